@@ -1,0 +1,42 @@
+# Quick start: `make demo` and `make test` on a fresh machine (Python 3.11, pip, apt).
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+RIG    := $(VENV)/bin/rig
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup model demo test test-slow bench clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+
+# pyrealsense2 and open3d link against libusb-1.0 from the system.
+$(STAMP): pyproject.toml | $(PY)
+	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get install -y -q libusb-1.0-0 || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q libusb-1.0-0; }; }
+	$(PY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+# The default person-segmentation model (MediaPipe Selfie Segmentation, converted to ONNX once).
+model: $(STAMP)
+	$(RIG) models build
+
+demo: model
+	$(RIG) demo
+
+test: model
+	$(PY) -m pytest -m "not slow and not hardware" -q
+
+test-slow: model
+	$(PY) -m pytest -m "slow" -q
+
+bench: model
+	$(RIG) bench accuracy --quick
+	$(RIG) bench speed
+
+clean:
+	rm -rf $(VENV) build *.egg-info
