@@ -1,0 +1,176 @@
+"""One physical scene that every simulated device reads.
+
+People breathing on chairs in a furnished room, and a device whose pose comes
+from a motion source (scripted, or driven by the robot-base simulator).
+``Scene.render`` ray-casts what a depth sensor would see at a time ``t`` and
+returns it with the per-frame ground truth. Everything is deterministic from
+the seed: the same scene and time always give the same frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+
+from drivers.sim.motion import BackAndForth, DeviceMotion, Stationary
+from drivers.sim.people import CHEST_HEIGHT_M, Person, PersonConfig
+from drivers.sim.room import RoomConfig, room_mesh
+from drivers.sim.sensors import SensorModel
+
+MAX_PEOPLE = 254  # instance labels are uint8, 0 is background
+
+
+@dataclass
+class SceneConfig:
+    people: list[PersonConfig] = field(default_factory=lambda: [PersonConfig()])
+    motion: DeviceMotion | None = None
+    """None: a stationary device."""
+    seed: int = 0
+    camera_height_m: float = 0.85
+    """Height of the optical centre above the floor (an L515 on a gimbal on a small base)."""
+    room: RoomConfig = field(default_factory=RoomConfig)
+    radar_position: np.ndarray | None = None
+    """World position of the UWB radar; None: beside the first person, outside the LiDAR's view."""
+
+
+@dataclass
+class RenderedFrame:
+    t: float
+    depth_m: np.ndarray
+    """float32 (H, W) metres, 0 where the sensor returns nothing."""
+    instances: np.ndarray
+    """uint8 (H, W): 0 background, i + 1 where person i is the first surface hit."""
+    world_from_device: np.ndarray
+    truth: list[dict[str, Any]]
+
+
+def default_radar_position(people: list[Person], camera_height_m: float) -> np.ndarray:
+    """Beside and in front of the first person, facing them (paper Fig. 9)."""
+    chest = people[0].chest_point(0.0) if people else np.array([0, 0, 2.0])
+    return chest + np.array([-0.8, 0.0, -1.0])
+
+
+class Scene:
+    def __init__(self, config: SceneConfig) -> None:
+        if len(config.people) > MAX_PEOPLE:
+            raise ValueError(f"at most {MAX_PEOPLE} people")
+        self.config = config
+        self.floor_y = config.camera_height_m
+        self.people = [Person(p, self.floor_y, seed=config.seed * 1000 + i) for i, p in enumerate(config.people)]
+        self.motion: DeviceMotion = config.motion if config.motion is not None else Stationary()
+        self.radar_position = (
+            np.asarray(config.radar_position, float)
+            if config.radar_position is not None
+            else default_radar_position(self.people, config.camera_height_m)
+        )
+        far = max((p.distance_m for p in config.people), default=2.0)
+        static = [room_mesh(config.room, self.floor_y, far)] + [p.chair_mesh() for p in self.people]
+        self._static = o3d.t.geometry.RaycastingScene()
+        for v, tri in static:
+            self._static.add_triangles(
+                o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(tri.astype(np.uint32))
+            )
+        self._ray_cache: dict[tuple, np.ndarray] = {}
+
+    # -- geometry ---------------------------------------------------------------------------
+    def _camera_rays(self, sensor: SensorModel) -> np.ndarray:
+        """Per-pixel ray directions in the camera frame, z = 1 (so hit distance = depth)."""
+        key = (sensor.width, sensor.height, sensor.fx, sensor.fy, sensor.cx, sensor.cy)
+        if key not in self._ray_cache:
+            u, v = np.meshgrid(np.arange(sensor.width), np.arange(sensor.height))
+            d = np.stack([(u - sensor.cx) / sensor.fx, (v - sensor.cy) / sensor.fy, np.ones_like(u, float)], -1)
+            self._ray_cache[key] = d.reshape(-1, 3)
+        return self._ray_cache[key]
+
+    def _cast(self, scene: o3d.t.geometry.RaycastingScene, origin: np.ndarray, dirs: np.ndarray) -> dict:
+        rays = np.hstack([np.broadcast_to(origin, dirs.shape), dirs]).astype(np.float32)
+        return scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+
+    def render(self, sensor: SensorModel, t: float, ideal: bool = False) -> RenderedFrame:
+        """What ``sensor`` sees at true time ``t`` (ideal = no noise, dropouts or flying pixels)."""
+        pose = self.motion.pose(t)
+        dirs = self._camera_rays(sensor) @ pose[:3, :3].T
+        origin = pose[:3, 3]
+        hit_static = self._cast(self._static, origin, dirs)
+        t_static = hit_static["t_hit"].numpy()
+        normals = hit_static["primitive_normals"].numpy()
+        labels = np.zeros(len(dirs), np.uint8)
+        depth = t_static
+        if self.people:
+            dynamic = o3d.t.geometry.RaycastingScene()
+            ids = {}
+            for i, person in enumerate(self.people):
+                v, tri = person.body_mesh(t)
+                ids[dynamic.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(tri))] = i + 1
+            hit = self._cast(dynamic, origin, dirs)
+            t_dyn = hit["t_hit"].numpy()
+            closer = t_dyn < t_static
+            geom = hit["geometry_ids"].numpy()
+            lut = np.zeros(max(ids) + 2, np.uint8)
+            for gid, label in ids.items():
+                lut[gid] = label
+            labels = np.where(closer, lut[np.clip(geom, 0, len(lut) - 1)], 0).astype(np.uint8)
+            depth = np.where(closer, t_dyn, t_static)
+            normals = np.where(closer[:, None], hit["primitive_normals"].numpy(), normals)
+        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        shape = (sensor.height, sensor.width)
+        depth, labels = depth.reshape(shape), labels.reshape(shape)
+        if not ideal:
+            unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+            cos_inc = np.abs(np.einsum("ij,ij->i", unit, normals)).reshape(shape)
+            cos_inc = np.where(np.isfinite(cos_inc), cos_inc, 1.0)
+            depth = sensor.corrupt(depth, cos_inc, self._frame_rng(sensor, t))
+        return RenderedFrame(t=t, depth_m=depth, instances=labels, world_from_device=pose, truth=self.truth(t, labels))
+
+    def _frame_rng(self, sensor: SensorModel, t: float) -> np.random.Generator:
+        return np.random.default_rng([self.config.seed, int(round(t * 1e6)) & 0xFFFFFFFF, sensor.width])
+
+    # -- truth ------------------------------------------------------------------------------
+    def truth(self, t: float, labels: np.ndarray | None = None) -> list[dict[str, Any]]:
+        out = []
+        for i, person in enumerate(self.people):
+            item: dict[str, Any] = {"id": i, "pseudonym": person.config.pseudonym, **person.truth(t)}
+            if labels is not None:
+                vs, us = np.nonzero(labels == i + 1)
+                item["bbox_px"] = [int(us.min()), int(vs.min()), int(us.max()), int(vs.max())] if len(us) else None
+                item["pixels"] = int(len(us))
+            out.append(item)
+        return out
+
+
+def scene_for_trial(
+    distance_m: float = 2.0,
+    speed_m_s: float = 0.2,
+    people: int = 1,
+    rate_bpm: float | None = None,
+    seed: int = 0,
+    span_m: float = 0.5,
+) -> Scene:
+    """The paper's standard set-ups: one person facing the device, or two at the same distance
+    (the second seated sideways, as in the multi-person trial)."""
+    from drivers.sim.breathing import BreathingConfig
+    from drivers.sim.motion import Disturbance
+
+    rng = np.random.default_rng(seed)
+    configs = []
+    for i in range(people):
+        rate = rate_bpm if rate_bpm is not None else float(rng.uniform(10, 22))
+        depth_mm = float(rng.uniform(4, 10))
+        lateral = 0.0 if people == 1 else (i - (people - 1) / 2) * 0.9
+        configs.append(
+            PersonConfig(
+                pseudonym=f"S{i + 1:02d}",
+                distance_m=distance_m,
+                lateral_m=lateral,
+                yaw_deg=0.0 if (people == 1 or i == 1) else 60.0,
+                breathing=BreathingConfig(rate_bpm=rate, chest_pp_mm=depth_mm),
+            )
+        )
+    motion = BackAndForth(speed_m_s, span_m=span_m, disturbance=Disturbance(seed=seed)) if speed_m_s > 0 else None
+    return Scene(SceneConfig(people=configs, motion=motion, seed=seed))
+
+
+__all__ = ["Scene", "SceneConfig", "RenderedFrame", "scene_for_trial", "CHEST_HEIGHT_M"]

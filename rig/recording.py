@@ -1,0 +1,356 @@
+"""The rig's one recording format: MCAP with Foxglove schemas (see docs/recording-format.md).
+
+Depth frames are ``foxglove.RawImage`` (16UC1, depth unit in the channel
+metadata), intrinsics ``foxglove.CameraCalibration``, the device pose a
+``foxglove.FrameTransform``; simulator ground truth and pipeline outputs are JSON
+channels that Foxglove plots. Trial parameters are MCAP metadata records.
+
+Times: ``log_time`` is the host receive time, ``publish_time`` the device's
+capture time mapped onto the host timeline; both are nanoseconds on the rig's
+host timeline (``time.monotonic_ns`` of the recording host, offset to the UNIX
+epoch at the start of the trial so that Foxglove shows wall-clock times).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.decoder import DecoderFactory as McapDecoderFactory
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.schema import register_schema
+
+from rig.errors import RigError
+
+FORMAT_VERSION = "1"
+PROFILE = "lidar-rig"
+
+TOPIC_DEPTH = "/lidar/depth"
+TOPIC_CALIBRATION = "/lidar/calibration"
+TOPIC_TF = "/tf"
+TOPIC_TRUTH = "/sim/truth"
+TOPIC_INSTANCES = "/sim/instances"
+FRAME_WORLD = "world"
+FRAME_LIDAR = "lidar"
+
+# Chunks of ~1 MiB hold ~2 s of 320×240 depth after zstd: small enough that a killed
+# writer loses little, large enough to compress well.
+CHUNK_SIZE = 1 << 20
+
+
+@dataclass
+class DepthFrame:
+    """One depth image on the host timeline, the pipeline's unit of input."""
+
+    index: int
+    stamp_ns: int
+    """Capture time on the host timeline (ns)."""
+    depth_m: np.ndarray
+    """float32 (H, W) metres; 0 = no return."""
+    intrinsics: np.ndarray
+    """3×3 pinhole matrix K."""
+    world_from_device: np.ndarray | None = None
+    truth: list[dict[str, Any]] | None = None
+    instances: np.ndarray | None = None
+
+
+def _timestamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def _quaternion_xyzw(rotation: np.ndarray) -> tuple[float, float, float, float]:
+    """Rotation matrix → unit quaternion (x, y, z, w), numerically stable branch."""
+    m = rotation
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
+    return float(x), float(y), float(z), float(w)
+
+
+def _matrix_from_quaternion(x: float, y: float, z: float, w: float) -> np.ndarray:
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+class RecordingWriter:
+    """Writes one trial to MCAP. Use as a context manager so the summary is always written.
+
+    Channels are registered on first use. Anything not covered by a typed
+    method goes through :meth:`write_json` (schema'd JSON that Foxglove plots)
+    or :meth:`write_proto` (any protobuf message class).
+    """
+
+    def __init__(self, path: str | Path | BinaryIO, chunk_size: int = CHUNK_SIZE) -> None:
+        self.path = Path(path) if isinstance(path, (str, Path)) else None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                self._stream: BinaryIO = open(self.path, "wb")
+            except OSError as exc:
+                raise RigError(f"{self.path}: cannot write recording: {exc.strerror}") from exc
+        else:
+            self._stream = path  # type: ignore[assignment]
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library="lidar-rig")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self._closed = False
+        self._depth_shape: tuple[int, int] | None = None
+
+    # -- channels -----------------------------------------------------------------------------
+    def _proto_channel(self, topic: str, message_class: Any, metadata: dict[str, str] | None = None) -> int:
+        if topic not in self._channels:
+            name = message_class.DESCRIPTOR.full_name
+            if name not in self._schemas:
+                self._schemas[name] = register_schema(self._writer, message_class)
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="protobuf", schema_id=self._schemas[name], metadata=metadata or {}
+            )
+        return self._channels[topic]
+
+    def _json_channel(self, topic: str, schema: dict[str, Any], metadata: dict[str, str] | None = None) -> int:
+        if topic not in self._channels:
+            schema_id = self._writer.register_schema(
+                name=schema.get("title", topic.strip("/").replace("/", ".")),
+                encoding="jsonschema",
+                data=json.dumps(schema).encode(),
+            )
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=schema_id, metadata=metadata or {}
+            )
+        return self._channels[topic]
+
+    def _add(self, topic: str, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        seq = self._sequence.get(topic, 0)
+        self._writer.add_message(
+            channel_id=channel, log_time=int(log_time_ns), publish_time=int(publish_time_ns), data=data, sequence=seq
+        )
+        self._sequence[topic] = seq + 1
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def write_proto(self, topic: str, message: Any, log_time_ns: int, publish_time_ns: int | None = None,
+                    metadata: dict[str, str] | None = None) -> None:
+        channel = self._proto_channel(topic, type(message), metadata)
+        self._add(topic, channel, message.SerializeToString(), log_time_ns, publish_time_ns or log_time_ns)
+
+    def write_json(self, topic: str, payload: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None,
+                   schema: dict[str, Any] | None = None) -> None:
+        channel = self._json_channel(topic, schema or {"type": "object", "title": topic.strip("/").replace("/", ".")})
+        self._add(topic, channel, json.dumps(payload, separators=(",", ":")).encode(), log_time_ns,
+                  publish_time_ns or log_time_ns)
+
+    # -- typed streams --------------------------------------------------------------------------
+    def write_depth(self, depth_raw: np.ndarray, depth_unit_m: float, stamp_ns: int, log_time_ns: int | None = None,
+                    frame_id: str = FRAME_LIDAR, sensor: str = "", topic: str = TOPIC_DEPTH) -> None:
+        """One uint16 depth image; ``stamp_ns`` is the capture time on the host timeline."""
+        if depth_raw.dtype != np.uint16 or depth_raw.ndim != 2:
+            raise ValueError(f"depth must be a 2-D uint16 image, got {depth_raw.dtype} {depth_raw.shape}")
+        h, w = depth_raw.shape
+        msg = RawImage(
+            timestamp=_timestamp(stamp_ns), frame_id=frame_id, width=w, height=h, encoding="16UC1",
+            step=2 * w, data=np.ascontiguousarray(depth_raw).astype("<u2").tobytes(),
+        )
+        meta = {"depth_unit_m": repr(float(depth_unit_m)), "sensor": sensor}
+        self.write_proto(topic, msg, log_time_ns or stamp_ns, stamp_ns, metadata=meta)
+
+    def write_calibration(self, intrinsics: np.ndarray, width: int, height: int, stamp_ns: int,
+                          frame_id: str = FRAME_LIDAR, topic: str = TOPIC_CALIBRATION,
+                          distortion_model: str = "plumb_bob", distortion: list[float] | None = None) -> None:
+        k = np.asarray(intrinsics, float)
+        p = np.hstack([k, np.zeros((3, 1))])
+        msg = CameraCalibration(
+            timestamp=_timestamp(stamp_ns), frame_id=frame_id, width=width, height=height,
+            distortion_model=distortion_model, D=list(distortion or [0.0] * 5), K=k.ravel().tolist(),
+            R=np.eye(3).ravel().tolist(), P=p.ravel().tolist(),
+        )
+        self.write_proto(topic, msg, stamp_ns, stamp_ns)
+
+    def write_pose(self, world_from_device: np.ndarray, stamp_ns: int, parent: str = FRAME_WORLD,
+                   child: str = FRAME_LIDAR, topic: str = TOPIC_TF) -> None:
+        x, y, z, w = _quaternion_xyzw(world_from_device[:3, :3])
+        msg = FrameTransform(timestamp=_timestamp(stamp_ns), parent_frame_id=parent, child_frame_id=child)
+        t = world_from_device[:3, 3]
+        msg.translation.x, msg.translation.y, msg.translation.z = (float(v) for v in t)
+        msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w = x, y, z, w
+        self.write_proto(topic, msg, stamp_ns, stamp_ns)
+
+    def write_labels(self, labels: np.ndarray, stamp_ns: int, topic: str = TOPIC_INSTANCES) -> None:
+        """A uint8 label image (0 background, i + 1 person i)."""
+        h, w = labels.shape
+        msg = RawImage(timestamp=_timestamp(stamp_ns), frame_id=FRAME_LIDAR, width=w, height=h, encoding="mono8",
+                       step=w, data=np.ascontiguousarray(labels, np.uint8).tobytes())
+        self.write_proto(topic, msg, stamp_ns, stamp_ns)
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        """A metadata record; values are stored as strings (JSON for non-strings)."""
+        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
+
+    def add_attachment(self, name: str, media_type: str, data: bytes) -> None:
+        now = time.time_ns()
+        self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=media_type, data=data)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._writer.finish()
+            if self.path is not None:
+                self._stream.close()
+
+    def __enter__(self) -> "RecordingWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# -- reading ----------------------------------------------------------------------------------
+@dataclass
+class RecordingInfo:
+    path: Path
+    metadata: dict[str, dict[str, Any]] = field(default_factory=dict)
+    topics: dict[str, int] = field(default_factory=dict)
+    depth_unit_m: float | None = None
+
+
+def _parse_metadata(values: dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in values.items():
+        try:
+            out[k] = json.loads(v)
+        except (json.JSONDecodeError, TypeError):
+            out[k] = v
+    return out
+
+
+def _open(path: Path) -> BinaryIO:
+    if not path.exists():
+        raise RigError(f"{path}: no such file")
+    if path.is_dir():
+        raise RigError(f"{path}: is a folder, not an MCAP recording")
+    stream = open(path, "rb")
+    if stream.read(8) != b"\x89MCAP0\r\n":
+        stream.close()
+        raise RigError(f"{path}: not an MCAP file (bad magic at byte 0)")
+    stream.seek(0)
+    return stream
+
+
+def read_info(path: str | Path) -> RecordingInfo:
+    """Topics, message counts and metadata, from the summary (fast)."""
+    path = Path(path)
+    with _open(path) as stream:
+        try:
+            reader = make_reader(stream)
+            summary = reader.get_summary()
+            info = RecordingInfo(path=path)
+            for m in reader.iter_metadata():
+                info.metadata[m.name] = _parse_metadata(m.metadata)
+        except McapError as exc:
+            raise RigError(f"{path}: corrupt MCAP ({exc}); try `rig recover`") from exc
+        if summary is None:
+            raise RigError(f"{path}: MCAP has no summary (killed writer?); run `rig recover {path}`")
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        for cid, ch in summary.channels.items():
+            info.topics[ch.topic] = counts.get(cid, 0)
+            if ch.topic == TOPIC_DEPTH and "depth_unit_m" in ch.metadata:
+                info.depth_unit_m = float(ch.metadata["depth_unit_m"])
+        return info
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    """Decodes the rig's JSON channels (truth, pipeline outputs) to dicts."""
+
+    def decoder_for(self, message_encoding: str, schema: Any) -> Any:
+        return (lambda data: json.loads(data)) if message_encoding == "json" else None
+
+
+DECODERS = [DecoderFactory(), JsonDecoderFactory()]
+
+
+def _stamp_ns(ts: Timestamp) -> int:
+    return ts.seconds * 1_000_000_000 + ts.nanos
+
+
+def _decode_depth(msg: RawImage, unit: float, where: str) -> np.ndarray:
+    if msg.encoding != "16UC1":
+        raise RigError(f"{where}: depth encoding {msg.encoding!r}, expected '16UC1'")
+    if len(msg.data) < msg.step * msg.height or msg.step < 2 * msg.width:
+        raise RigError(f"{where}: depth image data is {len(msg.data)} bytes, expected {msg.step * msg.height}")
+    raw = np.frombuffer(msg.data, dtype="<u2", count=msg.step * msg.height // 2).reshape(msg.height, msg.step // 2)
+    return raw[:, : msg.width].astype(np.float32) * np.float32(unit)
+
+
+def iter_depth_frames(path: str | Path, with_truth: bool = True) -> Iterator[DepthFrame]:
+    """Depth frames in capture order, each with the latest intrinsics, pose and truth.
+
+    A file without depth or without calibration raises a one-line RigError.
+    """
+    path = Path(path)
+    info = read_info(path)
+    if not info.topics.get(TOPIC_DEPTH):
+        raise RigError(f"{path}: no depth frames (topic {TOPIC_DEPTH} missing or empty)")
+    unit = info.depth_unit_m or 0.001
+    topics = [TOPIC_DEPTH, TOPIC_CALIBRATION, TOPIC_TF] + ([TOPIC_TRUTH, TOPIC_INSTANCES] if with_truth else [])
+    intrinsics: np.ndarray | None = None
+    pose: np.ndarray | None = None
+    pending: dict[int, dict[str, Any]] = {}
+    index = 0
+    with _open(path) as stream:
+        reader = make_reader(stream, decoder_factories=DECODERS)
+        try:
+            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
+                topic = channel.topic
+                if topic == TOPIC_CALIBRATION:
+                    intrinsics = np.asarray(decoded.K, float).reshape(3, 3)
+                elif topic == TOPIC_TF:
+                    pose = np.eye(4)
+                    r = decoded.rotation
+                    pose[:3, :3] = _matrix_from_quaternion(r.x, r.y, r.z, r.w)
+                    pose[:3, 3] = [decoded.translation.x, decoded.translation.y, decoded.translation.z]
+                elif topic == TOPIC_TRUTH:
+                    pending.setdefault(message.publish_time, {})["truth"] = decoded
+                elif topic == TOPIC_INSTANCES:
+                    pending.setdefault(message.publish_time, {})["instances"] = np.frombuffer(
+                        decoded.data, np.uint8).reshape(decoded.height, decoded.width)
+                elif topic == TOPIC_DEPTH:
+                    where = f"{path}: depth frame {index}"
+                    if intrinsics is None:
+                        raise RigError(f"{where}: no camera calibration before it (topic {TOPIC_CALIBRATION})")
+                    extra = pending.pop(message.publish_time, {})
+                    yield DepthFrame(
+                        index=index, stamp_ns=_stamp_ns(decoded.timestamp), depth_m=_decode_depth(decoded, unit, where),
+                        intrinsics=intrinsics, world_from_device=pose, truth=(extra.get("truth") or {}).get("people"),
+                        instances=extra.get("instances"),
+                    )
+                    index += 1
+        except McapError as exc:
+            raise RigError(f"{path}: corrupt MCAP after depth frame {index} ({exc})") from exc

@@ -1,0 +1,97 @@
+"""`rig simulate`: render a simulated trial straight into a recording.
+
+This is the scene-to-file path without the device drivers (those come with
+their own simulators on the real transports); it produces exactly the format
+the recorder writes, with the simulator's ground truth on its own topics.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drivers.sim.clock import TransportDelay
+from drivers.sim.scene import Scene, scene_for_trial
+from drivers.sim.sensors import SENSORS, SensorModel
+from rig import recording
+from rig.errors import RigError
+from rig.progress import progress_bar
+from rig.version import software_version
+
+
+@dataclass(frozen=True)
+class SimulatedTrial:
+    speed_m_s: float = 0.2
+    distance_m: float = 2.0
+    duration_s: float = 60.0
+    rate_hz: float = 15.0
+    people: int = 1
+    sensor: str = "l515"
+    seed: int = 1
+    span_m: float = 0.5
+    rate_bpm: float | None = None
+
+    def validate(self) -> None:
+        if self.sensor not in SENSORS:
+            raise RigError(f"--sensor {self.sensor!r}: expected one of {', '.join(sorted(SENSORS))}")
+        if not 0 <= self.speed_m_s <= 0.3:
+            raise RigError(f"--speed {self.speed_m_s} m/s outside 0–0.30 (the robot base's limit)")
+        if not 0.3 <= self.distance_m <= 9:
+            raise RigError(f"--distance {self.distance_m} m outside 0.3–9")
+        if self.duration_s <= 0 or not 0 < self.rate_hz <= SENSORS[self.sensor].rate_hz:
+            raise RigError(f"--duration must be > 0 and --rate in (0, {SENSORS[self.sensor].rate_hz}] Hz")
+        if not 1 <= self.people <= 4:
+            raise RigError(f"--people {self.people}: 1–4 supported")
+
+
+def build_scene(trial: SimulatedTrial) -> Scene:
+    return scene_for_trial(
+        distance_m=trial.distance_m, speed_m_s=trial.speed_m_s, people=trial.people,
+        rate_bpm=trial.rate_bpm, seed=trial.seed, span_m=trial.span_m,
+    )
+
+
+def scene_metadata(scene: Scene) -> dict[str, object]:
+    return {
+        "people": [
+            {**asdict(p.config), "forward": p.forward.tolist()} for p in scene.people
+        ],
+        "radar_position": scene.radar_position.tolist(),
+        "camera_height_m": scene.config.camera_height_m,
+    }
+
+
+def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None = None, show_progress: bool = True) -> Path:
+    """Render ``trial`` frame by frame into ``output``; returns the path."""
+    trial.validate()
+    sensor: SensorModel = SENSORS[trial.sensor]
+    scene = build_scene(trial)
+    start = time.time_ns() if start_ns is None else start_ns
+    delay = TransportDelay(mean_s=0.004, jitter_s=0.002, seed=trial.seed)
+    n_frames = int(np.floor(trial.duration_s * trial.rate_hz))
+    with recording.RecordingWriter(output) as writer:
+        writer.add_metadata("trial", {
+            "protocol": "simulate", "source": "simulator", "sensor": sensor.name, **asdict(trial),
+            "truth_mean_rate_bpm": [p.breathing.mean_rate_bpm(0.0, n_frames / trial.rate_hz) for p in scene.people],
+        })
+        writer.add_metadata("scene", scene_metadata(scene))
+        writer.add_metadata("software", {"lidar_rig": software_version(), "format_version": recording.FORMAT_VERSION})
+        with progress_bar(f"simulating {output.name}", n_frames, enabled=show_progress) as advance:
+            for k in range(n_frames):
+                t = k / trial.rate_hz
+                frame = scene.render(sensor, t)
+                stamp = start + int(round(t * 1e9))
+                if k % max(int(trial.rate_hz), 1) == 0:
+                    writer.write_calibration(sensor.intrinsics, sensor.width, sensor.height, stamp)
+                writer.write_pose(frame.world_from_device, stamp)
+                writer.write_json(recording.TOPIC_TRUTH, {
+                    "t_s": t, "device_z_m": float(frame.world_from_device[2, 3]), "people": frame.truth,
+                }, stamp)
+                writer.write_labels(frame.instances, stamp)
+                writer.write_depth(sensor.to_raw(frame.depth_m), sensor.depth_unit_m, stamp,
+                                   log_time_ns=stamp + int(delay.sample() * 1e9), sensor=sensor.name)
+                advance()
+    return output
