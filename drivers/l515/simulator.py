@@ -1,0 +1,396 @@
+"""An L515 on librealsense's software device, fed by the scene renderer.
+
+The simulator registers an ``rs.software_device`` that looks like an L515
+(name, serial, firmware, product line, the three z16 depth modes with their
+intrinsics, depth units / visual preset / laser power / receiver gain options)
+into an ``rs.context``; the driver then streams from that context through the
+same ``rs.pipeline`` it uses for the real camera.
+
+A feeder thread renders the scene at the nominal 30 Hz capture times and stamps
+each frame with the simulated device clock at that capture time, never at the
+(later) time it was rendered, so timestamps stay honest when rendering is slow;
+such frames are counted as late, and when the feeder falls further behind it
+skips frame numbers, as an overloaded USB link drops frames. Every delivered
+frame is recorded with its true time, device time and scene truth.
+
+Optionally an RGB camera is added (rgb8, co-located with the depth camera); its
+image encodes depth and people so that alignment can be checked per pixel.
+Limits of 2.54.2's software device: it cannot be removed from its context (an
+unplug stops the frames; the device stays listed), the pipeline cannot pick it
+by serial (the driver verifies the serial after start instead), and its depth
+frames carry no depth units (``get_units() == 0``, so rs.align cannot use them).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+import pyrealsense2 as rs
+
+from drivers.l515.driver import DEPTH_UNIT_M, SUPPORTED_FPS, SUPPORTED_RESOLUTIONS, VISUAL_PRESETS
+from drivers.sim import sensors
+from drivers.sim.clock import DeviceClock, TransportDelay
+from drivers.sim.sensors import SensorModel
+
+log = logging.getLogger(__name__)
+
+SENSOR_NAME = "L500 Depth Sensor"
+COLOR_SENSOR_NAME = "RGB Camera"
+COLOR_RESOLUTIONS: tuple[tuple[int, int], ...] = ((640, 480), (1280, 720))
+COLOR_HFOV_DEG = 70.0
+COLOR_METRES_PER_LEVEL = 0.05
+"""The simulated colour image encodes the colour camera's own depth in red (5 cm per level)
+and people in green, so that alignment to depth can be checked pixel by pixel."""
+
+
+class Renderer(Protocol):
+    """What the simulator needs from the scene (``drivers.sim.scene.Scene`` is one)."""
+
+    def render(self, sensor: SensorModel, t: float, ideal: bool = False) -> Any: ...
+
+
+@dataclass
+class L515SimConfig:
+    serial: str = "f0000001"
+    firmware: str = "01.05.08.01"
+    clock: DeviceClock = field(default_factory=DeviceClock)
+    delay: TransportDelay = field(default_factory=lambda: TransportDelay(mean_s=0.002, jitter_s=0.001))
+    ideal: bool = False
+    """Render without sensor noise/dropouts (calibration targets in tests)."""
+    max_lag_s: float = 0.25
+    """Fall further behind the capture schedule than this and frames are skipped (dropped)."""
+    laser_power_default: float = 100.0
+    receiver_gain_default: float = 18.0
+    record_limit: int = 100_000
+    color: bool = False
+    """Also offer the RGB camera (rgb8, co-located with the depth camera: zero extrinsics)."""
+
+
+@dataclass
+class SimFrameRecord:
+    """What the simulator knows about one delivered frame: enough to measure sync against truth."""
+
+    frame_number: int
+    true_time_s: float
+    """Scene time of capture (s since the simulator started)."""
+    device_time_s: float
+    """The stamp the device put on it (its clock at the capture time)."""
+    delivered_host_ns: int
+    """``time.monotonic_ns()`` when it was handed to librealsense."""
+    render_s: float
+    late: bool
+    world_from_device: np.ndarray
+    truth: list[dict[str, Any]]
+
+
+@dataclass
+class SimStats:
+    delivered: int = 0
+    late: int = 0
+    skipped_behind: int = 0
+    dropped_injected: int = 0
+    stalled: int = 0
+
+
+def _option_range(lo: float, hi: float, step: float, default: float) -> rs.option_range:
+    r = rs.option_range()
+    r.min, r.max, r.step, r.default = lo, hi, step, default
+    return r
+
+
+def color_model(width: int, height: int) -> SensorModel:
+    """The colour camera as a pinhole with square pixels and a 70° horizontal field of view."""
+    f = (width / 2) / np.tan(np.deg2rad(COLOR_HFOV_DEG / 2))
+    return replace(sensors.L515, name="l515-rgb", width=width, height=height, fx=f, fy=f,
+                   cx=(width - 1) / 2, cy=(height - 1) / 2)
+
+
+def color_image(depth_m: np.ndarray, instances: np.ndarray) -> np.ndarray:
+    """rgb8 image encoding depth (red, 5 cm levels) and people (green)."""
+    rgb = np.zeros(depth_m.shape + (3,), np.uint8)
+    rgb[..., 0] = np.clip(np.round(depth_m / COLOR_METRES_PER_LEVEL), 0, 255).astype(np.uint8)
+    rgb[..., 1] = np.where(instances > 0, 255, 0).astype(np.uint8)
+    return rgb
+
+
+def make_video_stream(model: SensorModel, uid: int, stream: rs.stream = rs.stream.depth,
+                  fmt: rs.format = rs.format.z16, bpp: int = 2) -> rs.video_stream:
+    intr = rs.intrinsics()
+    intr.width, intr.height = model.width, model.height
+    intr.fx, intr.fy, intr.ppx, intr.ppy = model.fx, model.fy, model.cx, model.cy
+    intr.model = rs.distortion.none
+    intr.coeffs = [0.0] * 5
+    vs = rs.video_stream()
+    vs.type, vs.index, vs.uid = stream, 0, uid
+    vs.width, vs.height, vs.fps, vs.bpp, vs.fmt = model.width, model.height, SUPPORTED_FPS, bpp, fmt
+    vs.intrinsics = intr
+    return vs
+
+
+class L515Simulator:
+    """A simulated L515 inside ``context``; start() begins the 30 Hz capture schedule."""
+
+    def __init__(self, scene: Renderer, config: L515SimConfig | None = None,
+                 context: rs.context | None = None) -> None:
+        self.scene = scene
+        self.config = config or L515SimConfig()
+        self.context = context if context is not None else rs.context()
+        self.stats = SimStats()
+        self.records: deque[SimFrameRecord] = deque(maxlen=self.config.record_limit)
+        self._models: dict[int, SensorModel] = {}
+        self._color_sensor: rs.software_sensor | None = None
+        self._device, self._sensor = self._build_device()
+        self._device.add_to(self.context)
+        self._thread: threading.Thread | None = None
+        self._quit = threading.Event()
+        self._lock = threading.Lock()
+        self._unplugged = False
+        self._drop_next = 0
+        self._stall_until_true_s = -1.0
+        self._host_t0_ns = 0
+
+    # -- the software device --------------------------------------------------------------------
+    def _build_device(self) -> tuple[rs.software_device, rs.software_sensor]:
+        dev = rs.software_device()
+        dev.update_info(rs.camera_info.name, "Intel RealSense L515")
+        dev.register_info(rs.camera_info.serial_number, self.config.serial)
+        dev.register_info(rs.camera_info.firmware_version, self.config.firmware)
+        dev.register_info(rs.camera_info.product_line, "L500")
+        dev.register_info(rs.camera_info.product_id, "0B64")
+        sensor = dev.add_sensor(SENSOR_NAME)
+        depth_profiles = []
+        for uid, (w, h) in enumerate(SUPPORTED_RESOLUTIONS, start=1):
+            model = sensors.L515.at_resolution(w, h)
+            profile = sensor.add_video_stream(make_video_stream(model, uid), is_default=(w, h) == (320, 240))
+            self._models[profile.unique_id()] = model
+            depth_profiles.append(profile)
+        if self.config.color:
+            self._color_sensor = self._add_color_sensor(dev, depth_profiles)
+        sensor.add_read_only_option(rs.option.depth_units, DEPTH_UNIT_M)
+        presets = [int(p) for p in VISUAL_PRESETS.values()]
+        sensor.add_option(rs.option.visual_preset,
+                          _option_range(0, int(rs.l500_visual_preset.automatic), 1, min(presets)), True)
+        sensor.add_option(rs.option.laser_power, _option_range(0, 100, 1, self.config.laser_power_default), True)
+        sensor.add_option(rs.option.receiver_gain, _option_range(8, 18, 1, self.config.receiver_gain_default), True)
+        sensor.set_option(rs.option.laser_power, self.config.laser_power_default)
+        sensor.set_option(rs.option.receiver_gain, self.config.receiver_gain_default)
+        return dev, sensor
+
+    def _add_color_sensor(self, dev: rs.software_device, depth_profiles: list[rs.stream_profile]) -> rs.software_sensor:
+        """The RGB camera; zero extrinsics to depth because the scene renders from one device pose."""
+        sensor = dev.add_sensor(COLOR_SENSOR_NAME)
+        identity = rs.extrinsics()
+        identity.rotation = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        identity.translation = [0.0, 0.0, 0.0]
+        for uid, (w, h) in enumerate(COLOR_RESOLUTIONS, start=len(SUPPORTED_RESOLUTIONS) + 1):
+            model = color_model(w, h)
+            profile = sensor.add_video_stream(make_video_stream(model, uid, rs.stream.color, rs.format.rgb8, 3),
+                                              is_default=(w, h) == (1280, 720))
+            self._models[profile.unique_id()] = model
+            for depth_profile in depth_profiles:
+                depth_profile.register_extrinsics_to(profile, identity)
+        return sensor
+
+    @property
+    def serial(self) -> str:
+        return self.config.serial
+
+    # -- time ------------------------------------------------------------------------------------
+    def true_time(self, host_ns: int | None = None) -> float:
+        """Scene time (s) of a host ``time.monotonic_ns()`` reading (default: now)."""
+        ns = time.monotonic_ns() if host_ns is None else host_ns
+        return (ns - self._host_t0_ns) / 1e9
+
+    def record_for(self, frame_number: int) -> SimFrameRecord | None:
+        """The record of the latest delivered frame with this number."""
+        for rec in reversed(self.records):
+            if rec.frame_number == frame_number:
+                return rec
+        return None
+
+    # -- faults ----------------------------------------------------------------------------------
+    def unplug(self) -> None:
+        """The cable is pulled: no frame is delivered any more (2.54.2 cannot remove a software
+        device from its context, so it stays listed, as a hung USB device does)."""
+        self._unplugged = True
+
+    def drop_frames(self, n: int) -> None:
+        """Lose the next ``n`` captures: their frame numbers are skipped."""
+        with self._lock:
+            self._drop_next += int(n)
+
+    def stall(self, seconds: float) -> None:
+        """The device stops delivering for ``seconds``; the frames captured meanwhile are lost."""
+        with self._lock:
+            self._stall_until_true_s = self.true_time() + float(seconds)
+
+    # -- feeding ---------------------------------------------------------------------------------
+    def start(self) -> "L515Simulator":
+        """Start the scene clock (t = 0 now) and the feeder thread."""
+        if self._thread is None:
+            self._host_t0_ns = time.monotonic_ns()
+            self._quit.clear()
+            self._thread = threading.Thread(target=self._feed_loop, name="l515-sim", daemon=True)
+            self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._quit.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self._thread = None
+
+    def __enter__(self) -> "L515Simulator":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _active_profile(self) -> rs.video_stream_profile | None:
+        active = self._sensor.get_active_streams()
+        return active[0].as_video_stream_profile() if active else None
+
+    def _feed_loop(self) -> None:
+        """Follow the capture schedule of whichever depth mode the host started, until closed."""
+        while not self._quit.is_set():
+            profile = self._active_profile()
+            if profile is None or self._unplugged:
+                self._quit.wait(0.01)
+                continue
+            self._stream(profile)
+
+    def _stream(self, profile: rs.video_stream_profile) -> None:
+        """One streaming session: frame numbers start at 0 when the host starts the stream."""
+        period = 1.0 / SUPPORTED_FPS
+        t_start = self.true_time()
+        number = 0
+        while not self._quit.is_set():
+            active = self._active_profile()
+            if active is None or active.unique_id() != profile.unique_id():
+                return
+            t_capture = t_start + number * period
+            if not self._wait_until(t_capture):
+                return
+            if self._unplugged:
+                return
+            if self._should_skip(t_capture):
+                number += 1
+                continue
+            number = self._deliver(profile, number, t_capture, period, t_start)
+
+    def _wait_until(self, true_t: float) -> bool:
+        """Sleep until the scene clock reaches ``true_t``; False if the simulator is closing."""
+        while True:
+            remaining = true_t - self.true_time()
+            if remaining <= 0:
+                return True
+            if self._quit.wait(min(remaining, 0.05)):
+                return False
+
+    def _should_skip(self, t_capture: float) -> bool:
+        """Injected drops and stalls lose the capture at ``t_capture``."""
+        with self._lock:
+            if self._drop_next > 0:
+                self._drop_next -= 1
+                self.stats.dropped_injected += 1
+                return True
+            if t_capture < self._stall_until_true_s:
+                self.stats.stalled += 1
+                return True
+        return False
+
+    def _deliver(self, profile: rs.video_stream_profile, number: int, t_capture: float,
+                 period: float, t_start: float) -> int:
+        """Render, stamp and inject one frame; returns the next frame number to capture."""
+        model = self._models[profile.unique_id()]
+        t0 = time.perf_counter()
+        rendered = self.scene.render(model, t_capture, ideal=self.config.ideal)
+        raw = model.to_raw(np.asarray(rendered.depth_m, np.float32))
+        color = self._render_color(t_capture)
+        render_s = time.perf_counter() - t0
+        time.sleep(self.config.delay.sample())  # USB transfer before the host sees it
+        device_t = float(self.config.clock.device_time(t_capture))
+        late = self.true_time() > t_capture + period
+        if self._unplugged:  # pulled while this frame was on its way: it never arrives
+            return number + 1
+        # Both images of a capture go in back to back, as the camera sends them, so that
+        # librealsense's syncer pairs them instead of giving up on a colour frame still rendering.
+        self._inject(profile, raw, number, device_t)
+        if color is not None:
+            self._inject_color(color, number, device_t)
+        self.stats.delivered += 1
+        self.stats.late += int(late)
+        self.records.append(SimFrameRecord(number, t_capture, device_t, time.monotonic_ns(), render_s, late,
+                                           np.asarray(rendered.world_from_device), rendered.truth))
+        next_number = number + 1
+        behind = self.true_time() - (t_start + next_number * period)
+        if behind > self.config.max_lag_s:  # the link drops what it cannot carry
+            caught_up = int(np.floor((self.true_time() - t_start) / period))
+            self.stats.skipped_behind += caught_up - next_number
+            next_number = caught_up
+        return next_number
+
+    def _render_color(self, t_capture: float) -> tuple[rs.video_stream_profile, np.ndarray] | None:
+        """The colour image of the capture at ``t_capture``, if the host streams colour."""
+        if self._color_sensor is None:
+            return None
+        active = self._color_sensor.get_active_streams()
+        if not active:
+            return None
+        profile = active[0].as_video_stream_profile()
+        rendered = self.scene.render(self._models[profile.unique_id()], t_capture, ideal=True)
+        return profile, np.ascontiguousarray(color_image(np.asarray(rendered.depth_m), np.asarray(rendered.instances)))
+
+    def _inject_color(self, color: tuple[rs.video_stream_profile, np.ndarray], number: int, device_t: float) -> None:
+        """The colour frame of the same capture (same number and stamp, so the syncer pairs them)."""
+        assert self._color_sensor is not None
+        profile, rgb = color
+        frame = rs.software_video_frame()
+        frame.pixels = rgb
+        frame.bpp = 3
+        frame.stride = 3 * rgb.shape[1]
+        frame.timestamp = device_t * 1000.0
+        frame.domain = rs.timestamp_domain.hardware_clock
+        frame.frame_number = number
+        frame.profile = profile
+        self._color_sensor.on_video_frame(frame)
+
+    def _inject(self, profile: rs.video_stream_profile, raw: np.ndarray, number: int, device_t: float) -> None:
+        """Hand one z16 image to librealsense with hardware-clock stamp and metadata.
+
+        A fresh ``software_video_frame`` per frame: the binding copies the pixels into a
+        buffer librealsense frees itself, and re-setting ``pixels`` on a reused object would
+        free a buffer librealsense may still hold.
+        """
+        stamp_us = int(round(device_t * 1e6))
+        md = rs.frame_metadata_value
+        sensor = self._sensor
+        sensor.set_metadata(md.frame_counter, number)
+        sensor.set_metadata(md.frame_timestamp, stamp_us)
+        sensor.set_metadata(md.sensor_timestamp, stamp_us)
+        sensor.set_metadata(md.time_of_arrival, time.time_ns() // 1_000_000)
+        sensor.set_metadata(md.actual_fps, SUPPORTED_FPS * 1000)
+        sensor.set_metadata(md.frame_laser_power, int(sensor.get_option(rs.option.laser_power)))
+        sensor.set_metadata(md.frame_laser_power_mode, 1)
+        sensor.set_metadata(md.gain_level, int(sensor.get_option(rs.option.receiver_gain)))
+        sensor.set_metadata(md.preset, int(sensor.get_option(rs.option.visual_preset)))
+        frame = rs.software_video_frame()
+        pixels = np.ascontiguousarray(raw, dtype=np.uint16)
+        frame.pixels = pixels
+        frame.bpp = 2
+        frame.stride = 2 * pixels.shape[1]
+        frame.timestamp = device_t * 1000.0
+        frame.domain = rs.timestamp_domain.hardware_clock
+        frame.frame_number = number
+        frame.profile = profile
+        sensor.on_video_frame(frame)
+
+
+__all__ = ["L515Simulator", "L515SimConfig", "SimFrameRecord", "SimStats", "SENSOR_NAME", "color_model",
+           "color_image", "make_video_stream", "COLOR_METRES_PER_LEVEL"]
