@@ -33,8 +33,113 @@ def _add_models(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_import(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("import", help="convert a recording from another tool into the rig's MCAP format")
+    # One sub-subparser per source format: add a parser to `isub` with its own lazy handler.
+    isub = p.add_subparsers(dest="import_kind", required=True)
+    r = isub.add_parser("realsense", help="a RealSense .bag (realsense-viewer recording) -> MCAP")
+    r.add_argument("file", help="the .bag file")
+    r.add_argument("-o", "--output", help="the .mcap to write (default: FILE with .mcap suffix)")
+
+    def run(args: argparse.Namespace) -> int:
+        from drivers.l515.bag import cli_import_realsense
+
+        return cli_import_realsense(args)
+
+    r.set_defaults(func=run)
+
+    s = isub.add_parser("strayscanner", help="a Stray Scanner (iPhone LiDAR) capture folder -> MCAP")
+    s.add_argument("folder", help="the capture folder (depth/, confidence/, camera_matrix.csv, odometry.csv)")
+    s.add_argument("-o", "--output", help="the .mcap to write (default: FOLDER.mcap beside the folder)")
+    s.add_argument("--min-confidence", type=int, default=1, choices=(0, 1, 2),
+                   help="zero depth pixels whose ARKit confidence is below this (default 1; 0 keeps all)")
+    s.add_argument("--participant", help="participant pseudonym recorded in the trial metadata")
+
+    def run_strayscanner(args: argparse.Namespace) -> int:
+        from rig.importers.strayscanner import cli_import_strayscanner
+
+        return cli_import_strayscanner(args)
+
+    s.set_defaults(func=run_strayscanner)
+
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="record a simulated trial (scene → depth frames + truth) to MCAP")
+    p.add_argument("--speed", type=float, default=0.2, help="base speed, m/s (back and forth along the optical axis)")
+    p.add_argument("--distance", type=float, default=2.0, help="device-to-person distance at the nominal position, m")
+    p.add_argument("--duration", type=float, default=60.0, help="seconds")
+    p.add_argument("--rate", type=float, default=15.0, help="frames per second recorded (the L515 runs at 30)")
+    p.add_argument("--people", type=int, default=1)
+    p.add_argument("--sensor", default="l515", help="l515 or iphone13promax")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--span", type=float, default=0.5, help="travel of the back-and-forth motion, m")
+    p.add_argument("--breathing-rate", type=float, default=None, help="bpm (default: drawn from the seed)")
+    p.add_argument("-o", "--output", required=True, help="the .mcap to write")
+
+    def run(args: argparse.Namespace) -> int:
+        from pathlib import Path
+
+        from rig.simulate import SimulatedTrial, simulate_to_mcap
+
+        trial = SimulatedTrial(speed_m_s=args.speed, distance_m=args.distance, duration_s=args.duration,
+                               rate_hz=args.rate, people=args.people, sensor=args.sensor, seed=args.seed,
+                               span_m=args.span, rate_bpm=args.breathing_rate)
+        out = simulate_to_mcap(trial, Path(args.output))
+        print(f"wrote {out}")
+        return 0
+
+    p.set_defaults(func=run)
+
+
+def _add_analyze(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("analyze", help="respiration of every person in a recording (MCAP or Stray Scanner folder)")
+    p.add_argument("path", help="an .mcap recording or a Stray Scanner capture folder")
+    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
+    p.add_argument("--roi", default="auto", help="auto | u0,v0,u1,v1 (pixels, first frame) | a mask image")
+    p.add_argument("--roi-weight", type=float, default=0.2, help="MICP weight of RoI points")
+    p.add_argument("--eq4-abs", action="store_true", help="use eq. 4's |ICP| − |MICP| instead of the signed difference")
+    p.add_argument("--model", default=None, help="another ONNX person-segmentation model")
+    p.add_argument("--truth-masks", action="store_true", help="use the simulator's masks instead of segmentation")
+    p.add_argument("--outputs", default=None, help="write masks, translations and y(t) to this .mcap for Foxglove")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.analyze_cli import run_analyze
+
+        return run_analyze(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="benchmarks: accuracy and speed targets, printed as tables (--json)")
+    bsub = p.add_subparsers(dest="bench_name", required=True)
+    from rig.bench import BENCHMARKS
+
+    for name, (help_text, module, add_arguments, runner) in BENCHMARKS.items():
+        b = bsub.add_parser(name, help=help_text)
+        add_arguments(b)  # each benchmark declares its own options, --json among them
+        b.set_defaults(func=runner)
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="a whole simulated trial: record, analyse, score, report")
+    p.add_argument("--output-dir", default="recordings/demo", help="where the demo's recordings and report go")
+    p.add_argument("--duration", type=float, default=40.0, help="seconds per trial")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.demo import run_demo
+
+        return run_demo(args)
+
+    p.set_defaults(func=run)
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_models,
+    _add_simulate,
+    _add_analyze,
+    _add_bench,
+    _add_demo,
+    _add_import,
 ]
 
 

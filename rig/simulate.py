@@ -8,6 +8,7 @@ the recorder writes, with the simulator's ground truth on its own topics.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from drivers.sim.sensors import SENSORS, SensorModel
 from rig import recording
 from rig.errors import RigError
 from rig.progress import progress_bar
+from rig.recording import DepthFrame
 from rig.version import software_version
 
 
@@ -62,6 +64,20 @@ def scene_metadata(scene: Scene) -> dict[str, object]:
         "radar_position": scene.radar_position.tolist(),
         "camera_height_m": scene.config.camera_height_m,
     }
+
+
+def iter_simulated_frames(scene: Scene, sensor: SensorModel, rate_hz: float, duration_s: float,
+                          start_ns: int = 0) -> Iterator[DepthFrame]:
+    """Render a scene straight into pipeline frames (no file), with truth attached."""
+    for k in range(int(np.floor(duration_s * rate_hz))):
+        t = k / rate_hz
+        frame = scene.render(sensor, t)
+        raw = sensor.to_raw(frame.depth_m)
+        yield DepthFrame(
+            index=k, stamp_ns=start_ns + int(round(t * 1e9)), depth_m=raw.astype(np.float32) * np.float32(sensor.depth_unit_m),
+            intrinsics=sensor.intrinsics, world_from_device=frame.world_from_device, truth=frame.truth,
+            instances=frame.instances,
+        )
 
 
 def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None = None, show_progress: bool = True) -> Path:

@@ -1,0 +1,380 @@
+"""The whole pipeline over a recording: depth frames in, per-person respiration out.
+
+Per frame: segment people (II.B), build each person's cloud and clean it with
+SOR (II.B), register it onto that person's first cloud with ICP and MICP,
+warm-started from the previous frame (II.C–D), and keep the translations. At
+the end, eq. 4 turns the translations into a respiration signal and rate
+(II.E), next to the paper's two baselines. A registration that loses lock
+(after a bump or a run of dropped frames) is detected and re-seeded.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline import baselines, respiration
+from pipeline.micp import ICPConfig, PairResult, ReferenceCloud, register_pair, roi_weights
+from pipeline.pointcloud import CloudConfig, person_cloud
+from pipeline.roi import RoiSpec, select_roi
+from pipeline.segmentation import (InstanceTracker, PersonInstance, SegmentationConfig, person_mask, segment_probability,
+                                   split_instances)
+from rig.errors import RigError
+from rig.recording import DepthFrame
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RelockConfig:
+    """When a warm-started registration counts as lost, and is re-seeded."""
+
+    min_fitness: float = 0.35
+    """Below this inlier fraction a registration has lost the person."""
+    fitness_ratio: float = 0.7
+    """…or below this share of the other registration's fitness (ICP and MICP should agree)."""
+    max_step_m: float = 0.08
+    """…or a jump of the translation larger than the base can move between two frames."""
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    segmentation: SegmentationConfig = SegmentationConfig()
+    reference_cloud: CloudConfig = CloudConfig(max_points=20000)
+    source_cloud: CloudConfig = CloudConfig(max_points=4000)
+    icp: ICPConfig = ICPConfig()
+    roi: RoiSpec = RoiSpec()
+    roi_weight: float = 0.2
+    """MICP weight of RoI points (the paper's 0.2; others 1)."""
+    signed: bool = True
+    """y(t) as the signed ICP − MICP difference (default) or eq. 4's difference of absolute values."""
+    rate: respiration.RateConfig = respiration.RateConfig()
+    relock: RelockConfig = RelockConfig()
+    model: Any = None
+    """ONNX model path or ModelSpec; None: the default model from `rig models build`."""
+    truth_masks: bool = False
+    """Use the simulator's instance masks instead of the model (isolates the later stages in benchmarks)."""
+    min_track_share: float = 0.3
+    """A target must be seen in this share of the frames to be reported (drops segmentation flukes)."""
+    baselines: bool = True
+
+
+@dataclass
+class TargetTrack:
+    """Everything the pipeline keeps about one person."""
+
+    track_id: int
+    first_index: int
+    first_bbox: tuple[int, int, int, int]
+    reference: ReferenceCloud
+    roi: np.ndarray
+    weights: np.ndarray
+    centroid: np.ndarray
+    t_s: list[float] = field(default_factory=list)
+    icp: list[np.ndarray] = field(default_factory=list)
+    micp: list[np.ndarray] = field(default_factory=list)
+    icp_fitness: list[float] = field(default_factory=list)
+    micp_fitness: list[float] = field(default_factory=list)
+    direct: list[float] = field(default_factory=list)
+    reseeds: int = 0
+    failed: int = 0
+    """Frames whose registration failed even after re-seeding (skipped)."""
+    last_icp: np.ndarray = field(default_factory=lambda: np.eye(4))
+    last_micp: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+@dataclass
+class TargetResult:
+    id: int
+    track_id: int
+    bbox_px: tuple[int, int, int, int]
+    frames: int
+    reseeds: int
+    failed_frames: int
+    roi_points: int
+    reference_points: int
+    t_s: np.ndarray
+    icp_translation: np.ndarray
+    micp_translation: np.ndarray
+    micp: respiration.RespirationEstimate
+    micp_abs: respiration.RespirationEstimate
+    icp_only: respiration.RespirationEstimate | None
+    direct: respiration.RespirationEstimate | None
+
+    @property
+    def respiration_rate_bpm(self) -> float:
+        return self.micp.rate_bpm
+
+    def summary(self) -> dict[str, Any]:
+        def rate(e: respiration.RespirationEstimate | None) -> float | None:
+            return None if e is None or not np.isfinite(e.rate_bpm) else round(e.rate_bpm, 3)
+
+        return {
+            "id": self.id,
+            "bbox_px": list(self.bbox_px),
+            "respiration_rate_bpm": rate(self.micp),
+            "rate_series": [[round(t, 2), round(r, 3)] for t, r in self.micp.rate_series if np.isfinite(r)],
+            "spectral_rate_bpm": None if not np.isfinite(self.micp.spectral_rate_bpm) else round(self.micp.spectral_rate_bpm, 3),
+            "eq4_abs_rate_bpm": rate(self.micp_abs),
+            "icp_only_rate_bpm": rate(self.icp_only),
+            "direct_roi_rate_bpm": rate(self.direct),
+            "frames": self.frames,
+            "reseeds": self.reseeds,
+            "failed_frames": self.failed_frames,
+            "roi_points": self.roi_points,
+            "reference_points": self.reference_points,
+        }
+
+
+@dataclass
+class AnalysisResult:
+    frames: int
+    duration_s: float
+    targets: list[TargetResult]
+    frames_without_person: int
+    stage_ms: dict[str, float]
+    warnings: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "frames": self.frames,
+            "duration_s": round(self.duration_s, 3),
+            "targets": [t.summary() for t in self.targets],
+            "frames_without_person": self.frames_without_person,
+            "stage_ms": {k: round(v, 3) for k, v in self.stage_ms.items()},
+            "warnings": self.warnings,
+        }
+
+
+class _StageTimer:
+    def __init__(self) -> None:
+        self.total: dict[str, float] = {}
+
+    def add(self, stage: str, started: float) -> float:
+        now = time.perf_counter()
+        self.total[stage] = self.total.get(stage, 0.0) + (now - started)
+        return now
+
+
+def _relative_pose(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+
+
+class Analyzer:
+    """Feed frames with :meth:`process`, then :meth:`result`. One instance per recording."""
+
+    def __init__(self, config: PipelineConfig = PipelineConfig(), segmenter: Any = None) -> None:
+        self.config = config
+        if segmenter is None and not config.truth_masks:
+            from pipeline.segmentation_model import PersonSegmenter
+
+            segmenter = PersonSegmenter(config.model)
+        self.segmenter = segmenter
+        self.tracker = InstanceTracker()
+        self.tracks: dict[int, TargetTrack] = {}
+        self.timer = _StageTimer()
+        self.frames = 0
+        self.frames_without_person = 0
+        self.first_stamp: int | None = None
+        self.last_stamp: int | None = None
+        self._rng = np.random.default_rng(0)
+        self.warnings: list[str] = []
+
+    # -- stage 1: who is where ----------------------------------------------------------------
+    def segment(self, frame: DepthFrame) -> list[np.ndarray]:
+        """Person masks of one frame, not yet tracked. Thread-safe: the pipeline runs it one frame ahead."""
+        cfg = self.config.segmentation
+        started = time.perf_counter()
+        if self.config.truth_masks:
+            if frame.instances is None:
+                raise RigError(f"frame {frame.index}: no simulator instance masks in this recording")
+            labels = frame.instances
+            parts = [(labels == k) & (frame.depth_m > 0) for k in np.unique(labels) if k != 0]
+            parts = [p for p in parts if p.sum() >= cfg.min_pixels]
+            self.timer.add("segment", started)
+            return parts
+        probability = segment_probability(frame.depth_m, self.segmenter, cfg)
+        started = self.timer.add("segment", started)
+        parts = split_instances(person_mask(probability, frame.depth_m, cfg), frame.depth_m, cfg, probability,
+                               frame.intrinsics)
+        self.timer.add("instances", started)
+        return parts
+
+    # -- stages 2–4 per person ----------------------------------------------------------------
+    def _start_track(self, inst: PersonInstance, frame: DepthFrame) -> TargetTrack | None:
+        points, pixels = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.reference_cloud, self._rng)
+        if len(points) < 200:
+            return None
+        try:
+            roi = select_roi(points, pixels, self.config.roi, frame.depth_m.shape)
+        except RigError as exc:
+            self.warnings.append(f"frame {frame.index}, person {inst.track_id}: {exc}")
+            return None
+        reference = ReferenceCloud(points, config=self.config.icp)
+        return TargetTrack(
+            track_id=inst.track_id, first_index=frame.index, first_bbox=inst.bbox_px, reference=reference,
+            roi=roi, weights=roi_weights(roi, self.config.roi_weight), centroid=points.mean(axis=0),
+        )
+
+    def _lost(self, pair: PairResult, track: TargetTrack) -> bool:
+        rc = self.config.relock
+        fi, fm = pair.icp.fitness, pair.micp.fitness
+        if min(fi, fm) < rc.min_fitness or min(fi, fm) < rc.fitness_ratio * max(fi, fm):
+            return True
+        return max(_relative_pose(pair.icp.transform, track.last_icp),
+                   _relative_pose(pair.micp.transform, track.last_micp)) > rc.max_step_m
+
+    def _register(self, track: TargetTrack, source: np.ndarray) -> PairResult | None:
+        """ICP and MICP from the previous frame's transforms; re-seeded if that lost lock. None: frame unusable."""
+        try:
+            pair: PairResult | None = register_pair(track.reference, None, track.weights, source,
+                                                    track.last_icp, track.last_micp)
+        except RigError:
+            pair = None
+        if pair is not None and not self._lost(pair, track):
+            return pair
+        # Re-seed both from the centroid offset: the base moves along z, so the centroid
+        # shift is a start from which ICP converges again.
+        seed = np.eye(4)
+        seed[:3, 3] = track.centroid - source.mean(axis=0)
+        try:
+            retry = register_pair(track.reference, None, track.weights, source, seed, seed)
+        except RigError:
+            retry = None
+        best = pair
+        if retry is not None and (pair is None or min(retry.icp.fitness, retry.micp.fitness)
+                                  > min(pair.icp.fitness, pair.micp.fitness)):
+            track.reseeds += 1
+            best = retry
+        if best is None or self._lost_for_good(best):
+            track.failed += 1
+            return None
+        return best
+
+    def _lost_for_good(self, pair: PairResult) -> bool:
+        rc = self.config.relock
+        return min(pair.icp.fitness, pair.micp.fitness) < rc.min_fitness
+
+    def process(self, frame: DepthFrame, parts: list[np.ndarray] | None = None) -> None:
+        """Run the pipeline on one frame; ``parts`` are its masks if :meth:`segment` already ran."""
+        if parts is None:
+            parts = self.segment(frame)
+        if self.first_stamp is None:
+            self.first_stamp = frame.stamp_ns
+        self.last_stamp = frame.stamp_ns
+        self.frames += 1
+        t_s = (frame.stamp_ns - self.first_stamp) * 1e-9
+        instances = self.tracker.update(parts, frame.depth_m)
+        if not instances:
+            self.frames_without_person += 1
+            return
+        for inst in instances:
+            track = self.tracks.get(inst.track_id)
+            if track is None:
+                started = time.perf_counter()
+                new = self._start_track(inst, frame)
+                self.timer.add("reference", started)
+                if new is not None:
+                    self.tracks[inst.track_id] = new
+                    new.t_s.append(t_s)
+                    new.icp.append(np.zeros(3))
+                    new.micp.append(np.zeros(3))
+                    new.icp_fitness.append(1.0)
+                    new.micp_fitness.append(1.0)
+                    new.direct.append(baselines.direct_roi_depth(new.reference, new.roi, new.reference.points)
+                                      if self.config.baselines else float("nan"))
+                continue
+            started = time.perf_counter()
+            source, _ = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.source_cloud, self._rng)
+            started = self.timer.add("cloud", started)
+            if len(source) < 50:
+                continue
+            pair = self._register(track, source)
+            started = self.timer.add("register", started)
+            if pair is None:
+                continue
+            track.last_icp, track.last_micp = pair.icp.transform, pair.micp.transform
+            track.t_s.append(t_s)
+            track.icp.append(pair.icp.translation)
+            track.micp.append(pair.micp.translation)
+            track.icp_fitness.append(pair.icp.fitness)
+            track.micp_fitness.append(pair.micp.fitness)
+            if self.config.baselines:
+                aligned = source @ pair.icp.transform[:3, :3].T + pair.icp.transform[:3, 3]
+                track.direct.append(baselines.direct_roi_depth(track.reference, track.roi, aligned))
+                self.timer.add("baselines", started)
+
+    def _finish(self, track: TargetTrack) -> TargetResult:
+        t = np.asarray(track.t_s)
+        icp, micp = np.asarray(track.icp), np.asarray(track.micp)
+        cfg = self.config
+        return TargetResult(
+            id=-1, track_id=track.track_id, bbox_px=track.first_bbox, frames=len(t), reseeds=track.reseeds, failed_frames=track.failed,
+            roi_points=int(track.roi.sum()), reference_points=len(track.reference),
+            t_s=t, icp_translation=icp, micp_translation=micp,
+            micp=respiration.estimate(t, respiration.eq4_signal(icp[:, 2], micp[:, 2], signed=cfg.signed), cfg.rate),
+            micp_abs=respiration.estimate(t, respiration.eq4_signal(icp[:, 2], micp[:, 2], signed=not cfg.signed), cfg.rate),
+            icp_only=respiration.estimate(t, baselines.icp_only_signal(icp[:, 2]), cfg.rate) if cfg.baselines else None,
+            direct=respiration.estimate(t, np.asarray(track.direct), cfg.rate) if cfg.baselines else None,
+        )
+
+    def result(self) -> AnalysisResult:
+        duration = 0.0 if self.first_stamp is None else (self.last_stamp - self.first_stamp) * 1e-9
+        keep = [tr for tr in self.tracks.values() if len(tr.t_s) >= max(10, self.config.min_track_share * self.frames)]
+        results = [self._finish(tr) for tr in sorted(keep, key=lambda tr: tr.first_bbox[0])]
+        for i, r in enumerate(results):
+            r.id = i
+        stage_ms = {k: v * 1e3 / max(self.frames, 1) for k, v in self.timer.total.items()}
+        warnings = list(self.warnings)
+        if self.frames_without_person:
+            warnings.append(f"{self.frames_without_person} of {self.frames} frames had no person and were skipped")
+        return AnalysisResult(self.frames, duration, results, self.frames_without_person, stage_ms, warnings)
+
+
+def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = PipelineConfig(), segmenter: Any = None,
+                   progress: Any = None, parallel: bool = True) -> AnalysisResult:
+    """Run the pipeline over ``frames``.
+
+    With ``parallel``, segmentation of frame k + 1 runs in a worker thread
+    while frame k is registered (onnxruntime and Open3D release the GIL), so
+    two cores are both busy.
+    """
+    analyzer = Analyzer(config, segmenter)
+    tick = progress or (lambda: None)
+    if not parallel:
+        for frame in frames:
+            analyzer.process(frame)
+            tick()
+        return analyzer.result()
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="segment") as pool:
+        pending: tuple[DepthFrame, Future] | None = None
+        for frame in frames:
+            ahead = pool.submit(analyzer.segment, frame)
+            if pending is not None:
+                analyzer.process(pending[0], pending[1].result())
+                tick()
+            pending = (frame, ahead)
+        if pending is not None:
+            analyzer.process(pending[0], pending[1].result())
+            tick()
+    return analyzer.result()
+
+
+def frames_from(path: Path) -> tuple[Iterable[DepthFrame], int | None]:
+    """Depth frames of an MCAP recording or a Stray Scanner folder, and their count if known."""
+    from rig import recording
+
+    if path.is_dir():
+        from rig.importers.strayscanner import iter_strayscanner_frames, read_capture
+
+        capture = read_capture(path)
+        return iter_strayscanner_frames(capture), len(capture.frame_ids)
+    info = recording.read_info(path)
+    return recording.iter_depth_frames(path), info.topics.get(recording.TOPIC_DEPTH)

@@ -1,0 +1,955 @@
+"""Weighted point-to-plane ICP: the solver behind both ICP and Masked ICP (MICP).
+
+The paper (II.C-E, eq. 1-4) registers each frame's person cloud ``Q_t`` onto the
+first frame's cloud ``P`` (the reference, with normals ``n_p``) by minimising
+
+    E(T) = sum over pairs (p, q) of ((p - T q) . n_p * w_p)^2        (eq. 3)
+
+with ``w_p = 1`` for plain ICP (eq. 1) and ``w_p = 0.2`` inside the chest/abdomen
+RoI for MICP.  The weight sits *inside* the square, as in eq. 3, so a RoI
+weight of 0.2 scales those residuals' influence by 0.04.  Open3D's ICP has no
+per-point weights, so this module implements the Gauss-Newton step itself and
+runs plain ICP through the very same code with all weights 1: the two results
+then differ only in the weights, which is what makes their difference the
+respiration signal.
+
+Sign convention: :func:`register` returns ``T`` with ``T @ q ~= p``, i.e. the
+transform that maps the *current* frame into the *reference* frame (Open3D's
+``registration_icp(source=Q_t, target=P)`` convention).  If the device moves
+toward the person by ``d`` along the optical axis, the person appears ``d``
+closer, so ``translation_z == +d``; if the chest moves toward the camera, ICP's
+``translation_z`` rises by a fraction of that while MICP's barely moves.
+
+Correspondences are exact nearest neighbours within ``max_correspondence_m``,
+found at each solver's *own* current transform (the same rule as Open3D, whose
+point-to-plane result the tests reproduce to micrometres with all weights 1).
+:func:`register_pair` runs ICP and MICP in lockstep; they share the reference's
+nanoflann index and normals, the thinned source, and a cache of *certified*
+nearest-neighbour candidates (see :class:`_NearestNeighbours`), which returns
+exactly what a fresh tree search would, so the two remain two distinct
+optimisations that differ only in the weights.
+
+Speed (``rig bench micp``): per frame the cost is one tree search of the
+thinned source (``max_source_points``, 2000) plus a few thousand-point passes
+per iteration; warm start from the previous frame's transform, or better from
+:func:`constant_velocity_init`.  The passes are compiled with numba when it is
+installed (pinned by the lead, see the report); otherwise the same formulas run
+in numpy, about 3x slower per iteration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from rig.errors import RigError
+
+try:  # optional accelerator of the per-iteration arithmetic; same results without it, about 3x slower
+    import numba
+except ImportError:  # pragma: no cover - exercised where numba is absent
+    numba = None
+
+# The 6x6 normal equations of a person cloud have a condition number of
+# 1e2-1e5 (rotation columns carry the 1-4 m lever arm); a plane or a line
+# leaves a direction unconstrained and drives it past this.
+_MAX_CONDITION = 1e10
+# Fewer points than this cannot be a person cloud (and 6 are needed for 6 DOF).
+_MIN_CLOUD_POINTS = 10
+
+
+# --------------------------------------------------------------------------
+# Configuration and results
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RobustKernel:
+    """An M-estimator that down-weights large point-to-plane residuals.
+
+    Residue that statistical outlier removal leaves (background pixels at the
+    silhouette, flying pixels) produces residuals of centimetres; Tukey gives
+    them zero weight, Huber a weight falling as ``scale/|r|``.  The kernel acts
+    on the geometric residual ``(T q - p) . n_p``, not on the RoI-weighted one,
+    because whether a pair is an outlier does not depend on where it lies.
+    The weight formulas are Open3D's ``TukeyLoss``/``HuberLoss``.
+    """
+
+    kind: Literal["huber", "tukey"]
+    scale_m: float
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("huber", "tukey"):
+            raise RigError(f"robust_kernel.kind: expected 'huber' or 'tukey', got {self.kind!r}")
+        if not (math.isfinite(self.scale_m) and self.scale_m > 0):
+            raise RigError(f"robust_kernel.scale_m: expected a positive length in metres, got {self.scale_m!r}")
+
+
+@dataclass(frozen=True)
+class ICPConfig:
+    """Settings of one registration; the defaults suit 320x240 L515 person clouds at 1-4 m."""
+
+    max_correspondence_m: float = 0.05  # pairs farther apart are not correspondences
+    max_iterations: int = 30
+    # Converged when the last update moved no source point farther than this
+    # (translation plus rotation times the cloud's reach from the camera).
+    tolerance_m: float = 1e-5
+    normal_radius_m: float = 0.05  # reference normals: neighbours within this radius ...
+    normal_k: int = 30  # ... at most this many
+    robust_kernel: RobustKernel | None = None  # None: plain least squares, as the paper (Open3D default)
+    # The source is thinned to at most this many points (evenly over its index
+    # order, so depth-image order gives an even spread; the same points for ICP
+    # and MICP).  2000 points keep ICP+MICP near 3 ms a frame and the
+    # translation's noise near 0.05 mm at 2 mm depth noise.  None: use all.
+    max_source_points: int | None = 2000
+    min_correspondences: int = 30  # fewer inliers than this is a lost track, not a registration
+
+    def __post_init__(self) -> None:
+        positive = {
+            "max_correspondence_m": self.max_correspondence_m,
+            "normal_radius_m": self.normal_radius_m,
+        }
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise RigError(f"ICPConfig.{name}: expected a positive number, got {value!r}")
+        if not (math.isfinite(self.tolerance_m) and self.tolerance_m >= 0):
+            raise RigError(f"ICPConfig.tolerance_m: expected a non-negative number, got {self.tolerance_m!r}")
+        if self.max_iterations < 1:
+            raise RigError(f"ICPConfig.max_iterations: expected >= 1, got {self.max_iterations}")
+        if self.normal_k < 3:
+            raise RigError(f"ICPConfig.normal_k: expected >= 3 neighbours, got {self.normal_k}")
+        if self.max_source_points is not None and self.max_source_points < _MIN_CLOUD_POINTS:
+            raise RigError(
+                f"ICPConfig.max_source_points: expected None or >= {_MIN_CLOUD_POINTS}, got {self.max_source_points}"
+            )
+        if self.min_correspondences < 6:
+            raise RigError(f"ICPConfig.min_correspondences: expected >= 6 (six unknowns), got {self.min_correspondences}")
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of one registration; ``transform @ q ~= p`` (current frame -> reference frame).
+
+    ``fitness`` (inlier fraction of the source points used) and ``inlier_rmse``
+    (RMS Euclidean distance of the inlier pairs) follow Open3D's definitions and
+    are measured at the correspondences of the last iteration.
+    """
+
+    transform: np.ndarray  # (4, 4)
+    fitness: float
+    inlier_rmse: float
+    iterations: int
+    converged: bool
+
+    @property
+    def translation(self) -> np.ndarray:
+        """oo' of eq. 2, metres, in the reference camera frame."""
+        return self.transform[:3, 3].copy()
+
+    @property
+    def translation_z(self) -> float:
+        """oo' along the optical axis; +d when the device moved d toward the scene."""
+        return float(self.transform[2, 3])
+
+    @property
+    def rotation_deg(self) -> float:
+        """Angle of the rotation part, degrees."""
+        cos_angle = (np.trace(self.transform[:3, :3]) - 1.0) / 2.0
+        return math.degrees(math.acos(min(1.0, max(-1.0, cos_angle))))
+
+
+@dataclass
+class PairResult:
+    """ICP and MICP of one frame against the same reference."""
+
+    icp: RegistrationResult
+    micp: RegistrationResult
+    nn_queries: int = 0  # source points sent to the nearest-neighbour index (both solvers), a cost measure
+
+    @property
+    def z_difference_m(self) -> float:
+        """ICP minus MICP translation along z: the RoI (respiration) motion.
+
+        Eq. 4 of the paper subtracts absolute values, ``|icp_z| - |micp_z|``;
+        that equals this signed difference (up to the sign of the device's
+        offset) whenever both share a sign, and unlike it stays linear when the
+        device passes through its starting position, so the caller decides.
+        """
+        return self.icp.translation_z - self.micp.translation_z
+
+
+# --------------------------------------------------------------------------
+# Reference cloud
+# --------------------------------------------------------------------------
+
+
+def _as_points(points: np.ndarray, what: str) -> np.ndarray:
+    """Validate an (N, 3) finite cloud and return it as C-contiguous float64."""
+    array = np.asarray(points, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise RigError(f"{what}: expected an (N, 3) array of points, got shape {array.shape}")
+    if array.shape[0] < _MIN_CLOUD_POINTS:
+        raise RigError(f"{what}: {array.shape[0]} points, need at least {_MIN_CLOUD_POINTS}")
+    finite = np.isfinite(array).all(axis=1)
+    if not finite.all():
+        row = int(np.flatnonzero(~finite)[0])
+        raise RigError(f"{what}: point {row} is not finite ({array[row].tolist()}); drop invalid depth pixels first")
+    return np.ascontiguousarray(array)
+
+
+def _as_weights(weights: np.ndarray | None, count: int) -> np.ndarray:
+    """Validate per-reference-point weights (default: all 1, i.e. plain ICP)."""
+    if weights is None:
+        return np.ones(count)
+    array = np.asarray(weights, dtype=np.float64)
+    if array.shape != (count,):
+        raise RigError(f"weights: expected shape ({count},) to match the reference points, got {array.shape}")
+    bad = ~np.isfinite(array) | (array < 0)
+    if bad.any():
+        index = int(np.flatnonzero(bad)[0])
+        raise RigError(f"weights: weight {index} is {float(array[index])}; weights must be finite and >= 0")
+    if not (array > 0).any():
+        raise RigError("weights: all weights are 0, so no point constrains the registration")
+    return array
+
+
+def _estimate_normals(points: np.ndarray, config: ICPConfig, sensor_origin: np.ndarray) -> np.ndarray:
+    """Unit normals by local PCA (Open3D), oriented toward the sensor.
+
+    Orientation does not change a squared point-to-plane residual; it is fixed
+    only so that normals are reproducible and readable.
+    """
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius_m, max_nn=config.normal_k))
+    cloud.orient_normals_towards_camera_location(sensor_origin)
+    return np.asarray(cloud.normals).copy()
+
+
+def _as_normals(normals: np.ndarray, count: int) -> np.ndarray:
+    """Validate caller-supplied normals and normalise them to unit length."""
+    array = np.asarray(normals, dtype=np.float64)
+    if array.shape != (count, 3):
+        raise RigError(f"normals: expected shape ({count}, 3) to match the reference points, got {array.shape}")
+    lengths = np.linalg.norm(array, axis=1)
+    bad = ~np.isfinite(lengths) | (lengths < 1e-12)
+    if bad.any():
+        index = int(np.flatnonzero(bad)[0])
+        raise RigError(f"normals: normal {index} is zero or not finite ({array[index].tolist()})")
+    return array / lengths[:, None]
+
+
+class ReferenceCloud:
+    """The first frame's person cloud, prepared once: points, normals, NN index, weights.
+
+    ICP and MICP share one reference; :meth:`with_weights` gives the MICP view
+    without rebuilding the index or the normals.
+    """
+
+    def __init__(
+        self,
+        points: np.ndarray,
+        weights: np.ndarray | None = None,
+        normals: np.ndarray | None = None,
+        config: ICPConfig = ICPConfig(),
+        sensor_origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        import open3d.core as o3c
+
+        self.config = config
+        # A private copy: it is frozen below and must not freeze the caller's array.
+        self.points = _as_points(points, "reference points").copy()
+        self.weights = _as_weights(weights, len(self.points))
+        if normals is None:
+            self.normals = _estimate_normals(self.points, config, np.asarray(sensor_origin, dtype=np.float64))
+        else:
+            self.normals = _as_normals(normals, len(self.points))
+        self._index = o3c.nns.NearestNeighborSearch(o3c.Tensor(self.points))
+        if not self._index.knn_index():
+            raise RigError("reference points: Open3D could not build the nearest-neighbour index")
+        for array in (self.points, self.normals, self.weights):
+            array.setflags(write=False)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def with_weights(self, weights: np.ndarray | None) -> ReferenceCloud:
+        """The same reference (shared index and normals) with other per-point weights."""
+        other = copy.copy(self)
+        other.weights = _as_weights(weights, len(self.points))
+        other.weights.setflags(write=False)
+        return other
+
+    def k_nearest(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (M, k) of and squared distances (M, k) to the k nearest reference points, nearest first."""
+        import open3d.core as o3c
+
+        indices, squared = self._index.knn_search(o3c.Tensor(np.ascontiguousarray(query)), k)
+        return indices.numpy(), squared.numpy()
+
+
+class _NearestNeighbours:
+    """Exact nearest reference point of each source point, asking the index only where it may have changed.
+
+    Asking the index at x for the k nearest reference points (distances
+    d1 <= ... <= dk) certifies, for any x' with |x' - x| < (dk - d1) / 2,
+    that the nearest reference point of x' is one of those k: the best of
+    them is within d1 + |x' - x|, every other point at least dk - |x' - x|
+    away (triangle inequality).  So while a point stays inside its certified
+    ball its exact nearest neighbour costs k distance computations instead of
+    a tree search; ICP's later iterations move points by micrometres and
+    need almost no searches.  The certificate is a fact about the reference
+    alone, so ICP and MICP may use each other's searches and still each get
+    the exact nearest neighbours at their own transform.
+    """
+
+    # k: larger k, larger balls and fewer searches, but dearer searches.  On the
+    # benchmark's 2000-point sources k=4 needs 2.5k/2.1k searched points a frame
+    # at 1/2 m (k=2: 7.6k/3.8k; k=8: 2.1k/2.1k at twice the cost per search).
+    CANDIDATES = 4
+
+    def __init__(self, reference: ReferenceCloud, count: int) -> None:
+        self.reference = reference
+        self.k = min(self.CANDIDATES, len(reference))
+        self.anchors = np.zeros((count, 3))  # where each point was last searched from
+        self.candidates = np.zeros((count, self.k), dtype=np.int64)  # its k nearest there
+        self.margin_sq = np.full(count, -1.0)  # ((dk - d1) / 2)^2; -1: never searched
+        self.index = np.zeros(count, dtype=np.int64)
+        self.queried = 0  # points sent to the index, for the benchmark
+
+    def update(self, points: np.ndarray) -> np.ndarray:
+        """Index (M,) of the exact nearest reference point of each point; valid until the next update."""
+        stale = _nearest_candidate(points, self.anchors, self.margin_sq, self.candidates, self.reference.points, self.index)
+        if stale.any():
+            fresh = points[stale]
+            indices, squared = self.reference.k_nearest(fresh, self.k)
+            self.anchors[stale] = fresh
+            self.candidates[stale] = indices
+            self.index[stale] = indices[:, 0]
+            self.margin_sq[stale] = ((np.sqrt(squared[:, -1]) - np.sqrt(squared[:, 0])) / 2) ** 2
+            self.queried += len(fresh)
+        return self.index
+
+
+# --------------------------------------------------------------------------
+# Per-iteration arithmetic (numba when installed, else numpy; tests hold them equal)
+# --------------------------------------------------------------------------
+
+_NO_KERNEL, _HUBER, _TUKEY = 0, 1, 2
+_KERNEL_CODES = {None: _NO_KERNEL, "huber": _HUBER, "tukey": _TUKEY}
+
+
+def _move_numpy(source: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """T q for every source point."""
+    return source @ transform[:3, :3].T + transform[:3, 3]
+
+
+def _nearest_candidate_numpy(
+    points: np.ndarray,
+    anchors: np.ndarray,
+    margin_sq: np.ndarray,
+    candidates: np.ndarray,
+    ref_points: np.ndarray,
+    index_out: np.ndarray,
+) -> np.ndarray:
+    """Write the nearest of its candidates into ``index_out`` for each certified point; return the stale mask."""
+    offsets = points - anchors
+    stale = np.einsum("ij,ij->i", offsets, offsets) >= margin_sq
+    fresh = ~stale
+    if fresh.any():
+        near = candidates[fresh]
+        distances = np.sum((ref_points[near] - points[fresh][:, None, :]) ** 2, axis=2)
+        index_out[fresh] = near[np.arange(len(near)), np.argmin(distances, axis=1)]
+    return stale
+
+
+def _normal_equations_numpy(
+    moved: np.ndarray,
+    matched: np.ndarray,
+    ref_points: np.ndarray,
+    ref_normals: np.ndarray,
+    weights_sq: np.ndarray,
+    max_sq: float,
+    kernel_code: int,
+    kernel_scale: float,
+) -> tuple[np.ndarray, np.ndarray, int, float, float]:
+    """H = sum c J^T J and g = sum c J^T r over the inlier pairs, with c = w_p^2 * kernel(r).
+
+    With x = T q, a small left update (omega, v) of T changes the residual
+    r = (x - p) . n by (x x n) . omega + n . v, so J = [x x n, n].  Also
+    returns the inlier count, their summed squared distance and summed c.
+    """
+    offsets = moved - ref_points[matched]
+    squared = np.einsum("ij,ij->i", offsets, offsets)
+    inlier = squared <= max_sq
+    count = int(np.count_nonzero(inlier))
+    if count < len(moved):
+        moved, matched, offsets, squared = moved[inlier], matched[inlier], offsets[inlier], squared[inlier]
+    normals = ref_normals[matched]
+    residuals = np.einsum("ij,ij->i", offsets, normals)
+    pair_weights = weights_sq[matched]
+    if kernel_code == _TUKEY:
+        pair_weights = pair_weights * np.where(np.abs(residuals) <= kernel_scale, (1 - (residuals / kernel_scale) ** 2) ** 2, 0.0)
+    elif kernel_code == _HUBER:
+        pair_weights = pair_weights * np.minimum(1.0, kernel_scale / np.maximum(np.abs(residuals), 1e-300))
+    jacobian = np.empty((len(moved), 6))
+    jacobian[:, 0] = moved[:, 1] * normals[:, 2] - moved[:, 2] * normals[:, 1]
+    jacobian[:, 1] = moved[:, 2] * normals[:, 0] - moved[:, 0] * normals[:, 2]
+    jacobian[:, 2] = moved[:, 0] * normals[:, 1] - moved[:, 1] * normals[:, 0]
+    jacobian[:, 3:] = normals
+    weighted = jacobian.T * pair_weights
+    return weighted @ jacobian, weighted @ residuals, count, float(squared.sum()), float(pair_weights.sum())
+
+
+def _move_loop(source: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    moved = np.empty_like(source)
+    for i in range(source.shape[0]):
+        for row in range(3):
+            moved[i, row] = (
+                transform[row, 0] * source[i, 0]
+                + transform[row, 1] * source[i, 1]
+                + transform[row, 2] * source[i, 2]
+                + transform[row, 3]
+            )
+    return moved
+
+
+def _nearest_candidate_loop(points, anchors, margin_sq, candidates, ref_points, index_out):  # type: ignore[no-untyped-def]
+    stale = np.empty(points.shape[0], dtype=np.bool_)
+    for i in range(points.shape[0]):
+        x0, x1, x2 = points[i, 0], points[i, 1], points[i, 2]
+        d0, d1, d2 = x0 - anchors[i, 0], x1 - anchors[i, 1], x2 - anchors[i, 2]
+        stale[i] = d0 * d0 + d1 * d1 + d2 * d2 >= margin_sq[i]
+        if stale[i]:
+            continue
+        best, best_sq = candidates[i, 0], np.inf
+        for c in range(candidates.shape[1]):
+            j = candidates[i, c]
+            e0, e1, e2 = x0 - ref_points[j, 0], x1 - ref_points[j, 1], x2 - ref_points[j, 2]
+            squared = e0 * e0 + e1 * e1 + e2 * e2
+            if squared < best_sq:
+                best, best_sq = j, squared
+        index_out[i] = best
+    return stale
+
+
+def _normal_equations_loop(moved, matched, ref_points, ref_normals, weights_sq, max_sq, kernel_code, kernel_scale):  # type: ignore[no-untyped-def]
+    """The same sums as :func:`_normal_equations_numpy`, one pass, no temporaries."""
+    hessian = np.zeros((6, 6))
+    gradient = np.zeros(6)
+    jacobian = np.empty(6)
+    count, squared_sum, weight_sum = 0, 0.0, 0.0
+    for i in range(moved.shape[0]):
+        j = matched[i]
+        x0, x1, x2 = moved[i, 0], moved[i, 1], moved[i, 2]
+        d0, d1, d2 = x0 - ref_points[j, 0], x1 - ref_points[j, 1], x2 - ref_points[j, 2]
+        squared = d0 * d0 + d1 * d1 + d2 * d2
+        if not squared <= max_sq:
+            continue
+        count += 1
+        squared_sum += squared
+        n0, n1, n2 = ref_normals[j, 0], ref_normals[j, 1], ref_normals[j, 2]
+        residual = d0 * n0 + d1 * n1 + d2 * n2
+        weight = weights_sq[j]
+        if kernel_code == 2:  # Tukey
+            ratio = residual / kernel_scale
+            weight *= (1.0 - ratio * ratio) ** 2 if abs(residual) <= kernel_scale else 0.0
+        elif kernel_code == 1:  # Huber
+            weight *= min(1.0, kernel_scale / max(abs(residual), 1e-300))
+        weight_sum += weight
+        jacobian[0] = x1 * n2 - x2 * n1
+        jacobian[1] = x2 * n0 - x0 * n2
+        jacobian[2] = x0 * n1 - x1 * n0
+        jacobian[3], jacobian[4], jacobian[5] = n0, n1, n2
+        for a in range(6):
+            weighted = weight * jacobian[a]
+            gradient[a] += weighted * residual
+            for b in range(a, 6):
+                hessian[a, b] += weighted * jacobian[b]
+    for a in range(6):
+        for b in range(a):
+            hessian[a, b] = hessian[b, a]
+    return hessian, gradient, count, squared_sum, weight_sum
+
+
+if numba is not None:
+    _move = numba.njit(cache=True)(_move_loop)
+    _nearest_candidate = numba.njit(cache=True)(_nearest_candidate_loop)
+    _normal_equations = numba.njit(cache=True)(_normal_equations_loop)
+else:  # pragma: no cover
+    _move, _nearest_candidate, _normal_equations = _move_numpy, _nearest_candidate_numpy, _normal_equations_numpy
+
+
+# --------------------------------------------------------------------------
+# Solver
+# --------------------------------------------------------------------------
+
+
+def _rotation_from_vector(omega: np.ndarray) -> np.ndarray:
+    """Rodrigues: the rotation by |omega| radians about omega."""
+    angle = float(np.linalg.norm(omega))
+    if angle < 1e-12:
+        return np.eye(3)
+    axis = omega / angle
+    skew = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * skew + (1.0 - math.cos(angle)) * (skew @ skew)
+
+
+def _as_init(init: np.ndarray | None, what: str) -> np.ndarray:
+    """Validate a 4x4 rigid initial guess (default identity)."""
+    if init is None:
+        return np.eye(4)
+    array = np.asarray(init, dtype=np.float64)
+    if array.shape != (4, 4) or not np.isfinite(array).all():
+        raise RigError(f"{what}: expected a finite 4x4 transform, got shape {array.shape}")
+    rotation = array[:3, :3]
+    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) or not np.allclose(array[3], [0, 0, 0, 1]):
+        raise RigError(f"{what}: not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
+    return array.copy()
+
+
+def _thin_source(points: np.ndarray, max_points: int | None) -> np.ndarray:
+    """Evenly spaced subset (by index) of at most ``max_points`` points."""
+    if max_points is None or len(points) <= max_points:
+        return points
+    keep = np.linspace(0, len(points) - 1, max_points).round().astype(np.intp)
+    return np.ascontiguousarray(points[keep])
+
+
+@dataclass
+class _Solver:
+    """State of one weighted Gauss-Newton registration (ICP or MICP)."""
+
+    name: str
+    weights_sq: np.ndarray  # w_p^2 per reference point: eq. 3 has w_p inside the square
+    transform: np.ndarray
+    iterations: int = 0
+    converged: bool = False
+    fitness: float = 0.0
+    inlier_rmse: float = 0.0
+    _history: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (pairs, transform) of the last two steps
+
+    def move(self, source: np.ndarray) -> np.ndarray:
+        """The source points under the current transform (the NN query points)."""
+        return _move(source, self.transform)
+
+    def step(
+        self, reference: ReferenceCloud, moved: np.ndarray, matched: np.ndarray, source_reach: float, config: ICPConfig
+    ) -> None:
+        """One Gauss-Newton update from the nearest neighbours ``matched`` at the current transform.
+
+        ``source_reach`` is the largest distance of a source point from its own
+        origin; a moved point then lies within it plus |t| of the camera.
+        """
+        self.iterations += 1
+        kernel = config.robust_kernel
+        system = _normal_equations(
+            moved,
+            matched,
+            reference.points,
+            reference.normals,
+            self.weights_sq,
+            config.max_correspondence_m**2,
+            _KERNEL_CODES[None if kernel is None else kernel.kind],
+            1.0 if kernel is None else kernel.scale_m,
+        )
+        hessian, gradient, count, squared_sum, weight_sum = system
+        self.fitness = count / len(moved)
+        if count < config.min_correspondences:
+            raise RigError(
+                f"{self.name}: only {count} of {len(moved)} source points lie within max_correspondence_m="
+                f"{config.max_correspondence_m} m of the reference (iteration {self.iterations}); "
+                "the initial transform is too far off or the clouds do not overlap"
+            )
+        self.inlier_rmse = math.sqrt(squared_sum / count)
+        if not weight_sum > 0:
+            raise RigError(
+                f"{self.name}: every matched reference point has weight 0 (iteration {self.iterations}); "
+                "the zero-weight region (or the robust kernel's cut-off) covers the whole overlap"
+            )
+        update = _solve_normal_equations(hessian, gradient, self.name)
+        reach = source_reach + float(np.linalg.norm(self.transform[:3, 3]))  # bound on |T q| before the update
+        increment = np.eye(4)
+        increment[:3, :3] = _rotation_from_vector(update[:3])
+        increment[:3, 3] = update[3:]
+        self.transform = increment @ self.transform
+        self.converged = _largest_motion(update[3:], update[:3], reach) <= config.tolerance_m or self._is_cycling(
+            matched.copy(), reach, config
+        )
+
+    def _is_cycling(self, matched: np.ndarray, reach: float, config: ICPConfig) -> bool:
+        """True when the pairs and the resulting transform repeat those of two iterations ago.
+
+        Nearest-neighbour ICP on sampled surfaces can alternate between two
+        correspondence sets forever (a 2-cycle of some micrometres): the update
+        never shrinks, yet no further iteration would change anything.
+        Open3D's relative-RMSE criterion stops there too.
+        """
+        history = self._history
+        cycling = False
+        if len(history) == 2 and np.array_equal(history[0][0], matched):
+            back = np.linalg.inv(history[0][1]) @ self.transform
+            angle = math.acos(min(1.0, (np.trace(back[:3, :3]) - 1.0) / 2.0))
+            cycling = np.linalg.norm(back[:3, 3]) + angle * reach <= config.tolerance_m
+        self._history = [*history[-1:], (matched, self.transform)]
+        return cycling
+
+    def result(self) -> RegistrationResult:
+        return RegistrationResult(
+            transform=self.transform.copy(),
+            fitness=self.fitness,
+            inlier_rmse=self.inlier_rmse,
+            iterations=self.iterations,
+            converged=self.converged,
+        )
+
+
+def _largest_motion(translation: np.ndarray, rotation: np.ndarray, reach: float) -> float:
+    """Upper bound on how far a small motion (v, omega) moves a point within ``reach`` of the origin."""
+    return float(np.linalg.norm(translation) + np.linalg.norm(rotation) * reach)
+
+
+def _solve_normal_equations(hessian: np.ndarray, gradient: np.ndarray, name: str) -> np.ndarray:
+    """xi = -H^-1 g, refusing a system that leaves some motion unconstrained."""
+    eigenvalues, eigenvectors = np.linalg.eigh(hessian)
+    if not eigenvalues[0] > eigenvalues[-1] / _MAX_CONDITION:
+        raise RigError(
+            f"{name}: the geometry leaves a motion unconstrained (condition number "
+            f"{eigenvalues[-1] / max(eigenvalues[0], 1e-300):.1e}); a plane or a line cannot be registered point-to-plane"
+        )
+    return -(eigenvectors @ ((eigenvectors.T @ gradient) / eigenvalues))
+
+
+def _run_lockstep(reference: ReferenceCloud, source: np.ndarray, solvers: list[_Solver], config: ICPConfig) -> int:
+    """Iterate all solvers until each converges or runs out of iterations.
+
+    Each solver gets exact nearest neighbours at its own transform from one
+    shared :class:`_NearestNeighbours`.  Returns the number of points sent
+    to the nearest-neighbour index.
+    """
+    neighbours = _NearestNeighbours(reference, len(source))
+    source_reach = float(np.sqrt(np.einsum("ij,ij->i", source, source).max()))
+    active = list(solvers)
+    while active:
+        for solver in active:
+            moved = solver.move(source)
+            solver.step(reference, moved, neighbours.update(moved), source_reach, config)
+        active = [s for s in active if not s.converged and s.iterations < config.max_iterations]
+    return neighbours.queried
+
+
+def register(
+    reference: ReferenceCloud,
+    source_points: np.ndarray,
+    init: np.ndarray | None = None,
+    config: ICPConfig | None = None,
+) -> RegistrationResult:
+    """Weighted point-to-plane ICP of ``source_points`` onto ``reference`` (its weights).
+
+    ``init`` is the starting ``T`` (pass the previous frame's result to warm
+    start); ``config`` defaults to the one the reference was built with.
+    """
+    config = reference.config if config is None else config
+    source = _thin_source(_as_points(source_points, "source points"), config.max_source_points)
+    solver = _Solver("registration", reference.weights**2, _as_init(init, "init"))
+    _run_lockstep(reference, source, [solver], config)
+    return solver.result()
+
+
+def register_pair(
+    reference: ReferenceCloud,
+    weights_icp: np.ndarray | None,
+    weights_micp: np.ndarray,
+    source_points: np.ndarray,
+    init_icp: np.ndarray | None = None,
+    init_micp: np.ndarray | None = None,
+    config: ICPConfig | None = None,
+) -> PairResult:
+    """ICP and MICP of one frame: two independent optimisations run in lockstep.
+
+    They share the reference's index and normals, the thinned source and the
+    certified nearest-neighbour cache; each finds its exact correspondences
+    at its own transform and starts from its own ``init`` (its previous
+    frame's result, or :func:`constant_velocity_init` of its last two).
+    ``weights_icp=None`` means all 1.
+    """
+    config = reference.config if config is None else config
+    source = _thin_source(_as_points(source_points, "source points"), config.max_source_points)
+    icp = _Solver("ICP", _as_weights(weights_icp, len(reference)) ** 2, _as_init(init_icp, "init_icp"))
+    micp = _Solver("MICP", _as_weights(weights_micp, len(reference)) ** 2, _as_init(init_micp, "init_micp"))
+    queried = _run_lockstep(reference, source, [icp, micp], config)
+    return PairResult(icp=icp.result(), micp=micp.result(), nn_queries=queried)
+
+
+def constant_velocity_init(previous: np.ndarray, before_previous: np.ndarray) -> np.ndarray:
+    """Initial guess for the next frame: repeat the last frame-to-frame motion.
+
+    A robot base moving at 20 cm/s shifts the view ~7 mm a frame at 30 Hz;
+    starting from the previous result leaves all of that to the first
+    iterations (and to fresh nearest-neighbour queries), starting from this
+    prediction leaves only the change in velocity.  Transforms map each
+    frame into the reference frame, so the motion between frames is
+    ``inv(before_previous) @ previous`` applied on the right.
+    """
+    prediction = previous @ np.linalg.inv(before_previous) @ previous
+    rotation = prediction[:3, :3]
+    u, _, vt = np.linalg.svd(rotation)  # re-orthonormalise against drift
+    prediction[:3, :3] = u @ vt
+    return prediction
+
+
+def roi_weights(roi_mask: np.ndarray, roi_weight: float = 0.2) -> np.ndarray:
+    """MICP weights from a boolean RoI mask over the reference points (paper: 0.2 inside, 1 outside)."""
+    mask = np.asarray(roi_mask)
+    if mask.ndim != 1 or mask.dtype != bool:
+        raise RigError(f"roi_mask: expected a 1-D boolean array, got {mask.dtype} of shape {mask.shape}")
+    if not (math.isfinite(roi_weight) and roi_weight >= 0):
+        raise RigError(f"roi_weight: expected a finite number >= 0, got {roi_weight!r}")
+    return np.where(mask, roi_weight, 1.0)
+
+
+# --------------------------------------------------------------------------
+# Synthetic seated person (benchmark and tests)
+# --------------------------------------------------------------------------
+
+# Ellipsoids of a seated person in body coordinates (camera convention: x right,
+# y down, z away from the camera; origin at the sternum, metres): centre, semi-axes.
+_BODY_PARTS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "chest": ((0.0, -0.05, 0.0), (0.17, 0.25, 0.11)),
+    "abdomen": ((0.0, 0.18, 0.01), (0.15, 0.14, 0.11)),
+    "head": ((0.0, -0.45, 0.02), (0.09, 0.11, 0.10)),
+    "neck": ((0.0, -0.32, 0.03), (0.05, 0.06, 0.05)),
+    "left_upper_arm": ((-0.21, -0.05, 0.02), (0.05, 0.20, 0.05)),
+    "right_upper_arm": ((0.21, -0.05, 0.02), (0.05, 0.20, 0.05)),
+    "left_forearm": ((-0.15, 0.27, -0.12), (0.045, 0.045, 0.15)),
+    "right_forearm": ((0.15, 0.27, -0.12), (0.045, 0.045, 0.15)),
+    "left_thigh": ((-0.10, 0.36, -0.20), (0.075, 0.07, 0.24)),
+    "right_thigh": ((0.10, 0.36, -0.20), (0.075, 0.07, 0.24)),
+}
+# The RoI: the front of chest and abdomen within this box (body coordinates).
+_ROI_X_M = 0.12
+_ROI_Y_M = (-0.20, 0.26)
+# L515 depth at 320x240: 70 x 55 degree field of view.
+_L515_320x240 = (320, 240, 160.0 / math.tan(math.radians(35.0)), 120.0 / math.tan(math.radians(27.5)))
+
+
+@dataclass(frozen=True)
+class SyntheticFrame:
+    """One rendered depth frame of the seated person, as a camera-frame cloud."""
+
+    points: np.ndarray  # (N, 3) camera frame, metres
+    roi: np.ndarray  # (N,) bool: point lies on the chest/abdomen RoI
+
+
+def _roi_bump(body_points: np.ndarray) -> np.ndarray:
+    """Smooth 0..1 window over the RoI (1 in its middle, 0 at and beyond its edge)."""
+    x, y = body_points[:, 0], body_points[:, 1]
+    y_mid, y_half = (_ROI_Y_M[0] + _ROI_Y_M[1]) / 2, (_ROI_Y_M[1] - _ROI_Y_M[0]) / 2
+    u, v = np.clip(np.abs(x) / _ROI_X_M, 0, 1), np.clip(np.abs(y - y_mid) / y_half, 0, 1)
+    front = body_points[:, 2] < 0.02  # chest/abdomen front surface, not the arms behind
+    return np.cos(u * math.pi / 2) ** 2 * np.cos(v * math.pi / 2) ** 2 * front
+
+
+def render_seated_person(
+    body_to_camera: np.ndarray,
+    breathing_m: float = 0.0,
+    depth_noise_m: float = 0.002,
+    rng: np.random.Generator | None = None,
+) -> SyntheticFrame:
+    """Ray-cast the seated person as a 320x240 L515 depth frame would sample it.
+
+    ``body_to_camera`` places the body (4x4); ``breathing_m`` moves the RoI's
+    front surface along the body's z (negative = toward a camera in front) with
+    a smooth window; noise is added along each pixel's ray.
+    """
+    width, height, fx, fy = _L515_320x240
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    rays = np.stack([(u.ravel() - width / 2) / fx, (v.ravel() - height / 2) / fy, np.ones(u.size)], axis=1)
+    rotation, offset = body_to_camera[:3, :3], body_to_camera[:3, 3]
+    origin_body = -rotation.T @ offset
+    rays_body = rays @ rotation  # each ray expressed in body axes
+    depth = np.full(len(rays), np.inf)
+    for centre, axes in _BODY_PARTS.values():
+        o = (origin_body - np.asarray(centre)) / np.asarray(axes)
+        d = rays_body / np.asarray(axes)
+        a, b, c = np.einsum("ij,ij->i", d, d), d @ o, o @ o - 1.0
+        disc = b * b - a * c
+        hit = disc > 0
+        s = np.where(hit, (-b - np.sqrt(np.where(hit, disc, 0.0))) / a, np.inf)
+        depth = np.minimum(depth, np.where(s > 0, s, np.inf))
+    hit = np.isfinite(depth)
+    rng = np.random.default_rng(0) if rng is None else rng
+    depth = depth[hit] + rng.normal(0.0, depth_noise_m, hit.sum())
+    camera_points = rays[hit] * depth[:, None]
+    body_points = (camera_points - offset) @ rotation
+    bump = _roi_bump(body_points)
+    body_points[:, 2] += breathing_m * bump
+    return SyntheticFrame(points=body_points @ rotation.T + offset, roi=bump > 0.05)
+
+
+def rigid_transform(rotation_deg: tuple[float, float, float], translation_m: tuple[float, float, float]) -> np.ndarray:
+    """4x4 transform from xyz rotation-vector components (degrees) and a translation."""
+    transform = np.eye(4)
+    transform[:3, :3] = _rotation_from_vector(np.radians(np.asarray(rotation_deg, dtype=np.float64)))
+    transform[:3, 3] = translation_m
+    return transform
+
+
+def person_at(distance_m: float) -> np.ndarray:
+    """Body-to-camera pose of a person seated facing the camera at ``distance_m``."""
+    return rigid_transform((0.0, 0.0, 0.0), (0.0, 0.0, distance_m))
+
+
+# --------------------------------------------------------------------------
+# Benchmark: `rig bench micp`
+# --------------------------------------------------------------------------
+
+
+@dataclass
+class _BenchRow:
+    distance_m: float
+    reference_points: int
+    source_points: int  # after thinning
+    ms_median: float  # wall time of one ICP+MICP pair
+    ms_p90: float
+    cpu_ms_median: float  # process CPU time of one pair (less sensitive to other load)
+    iterations_icp: float  # mean per frame
+    iterations_micp: float
+    nn_queries: float  # mean points sent to the NN index per pair
+    device_error_mm: float  # RMS of MICP translation_z - true device motion
+    respiration_corr: float  # correlation of the ICP-MICP z difference with the true chest motion
+    respiration_gain: float  # least-squares slope of that difference on the true chest motion
+    # Machine calibration taken in the same run: one iteration of Open3D's own
+    # point-to-plane ICP on the full (unthinned) source cloud.
+    open3d_ms_per_iteration: float
+
+
+def _open3d_ms_per_iteration(reference: ReferenceCloud, frames: list[np.ndarray], config: ICPConfig) -> float:
+    """Median wall time of one Open3D point-to-plane iteration over a few frames (for comparison)."""
+    import open3d as o3d
+
+    registration = o3d.pipelines.registration
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(reference.points)))
+    target.normals = o3d.utility.Vector3dVector(np.array(reference.normals))
+    iterations, times = 5, []
+    for points in frames[:5]:
+        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        start = time.perf_counter()
+        registration.registration_icp(
+            source,
+            target,
+            config.max_correspondence_m,
+            np.eye(4),
+            registration.TransformationEstimationPointToPlane(),
+            registration.ICPConvergenceCriteria(0.0, 0.0, iterations),
+        )
+        times.append((time.perf_counter() - start) / iterations)
+    return float(np.median(times) * 1000)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``rig bench micp``."""
+    parser.add_argument("--distances", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0], help="person distances, m")
+    parser.add_argument("--frames", type=int, default=60, help="frames per distance (30 Hz)")
+    parser.add_argument("--speed", type=float, default=0.20, help="peak device speed along z, m/s")
+    parser.add_argument("--breathing-mm", type=float, default=5.0, help="chest displacement amplitude, mm")
+    parser.add_argument("--noise-mm", type=float, default=2.0, help="depth noise (1 sigma), mm")
+    parser.add_argument("--max-source-points", type=int, default=ICPConfig.max_source_points)
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+
+
+def _bench_scene(distance_m: float, args: argparse.Namespace) -> tuple[SyntheticFrame, list[np.ndarray], np.ndarray, np.ndarray]:
+    """Reference frame, moving-device frames, true device z motion and true chest motion toward the camera."""
+    rng = np.random.default_rng(int(distance_m * 1000))
+    times = np.arange(args.frames) / 30.0
+    motion_hz, breath_hz = 0.5, 0.25  # device goes to and fro at args.speed peak; 15 breaths a minute
+    device_z = args.speed / (2 * math.pi * motion_hz) * np.sin(2 * math.pi * motion_hz * times)
+    chest_toward = args.breathing_mm / 1000 * 0.5 * (1 - np.cos(2 * math.pi * breath_hz * times))
+    first = render_seated_person(person_at(distance_m), 0.0, args.noise_mm / 1000, rng)
+    frames = [
+        render_seated_person(person_at(distance_m - dz), -chest, args.noise_mm / 1000, rng).points
+        for dz, chest in zip(device_z, chest_toward)
+    ]
+    return first, frames, device_z, chest_toward
+
+
+def _bench_distance(distance_m: float, args: argparse.Namespace, config: ICPConfig) -> _BenchRow:
+    """Track the moving device over ``args.frames`` frames at one distance, as the pipeline would."""
+    first, frames, device_z, chest_toward = _bench_scene(distance_m, args)
+    reference = ReferenceCloud(first.points, config=config)
+    micp_weights = roi_weights(first.roi)
+    history_icp, history_micp = [np.eye(4)] * 2, [np.eye(4)] * 2
+    wall, cpu, pairs = [], [], []
+    for points in frames:
+        start_wall, start_cpu = time.perf_counter(), time.process_time()
+        pair = register_pair(
+            reference,
+            None,
+            micp_weights,
+            points,
+            constant_velocity_init(history_icp[-1], history_icp[-2]),
+            constant_velocity_init(history_micp[-1], history_micp[-2]),
+            config,
+        )
+        wall.append(time.perf_counter() - start_wall)
+        cpu.append(time.process_time() - start_cpu)
+        history_icp.append(pair.icp.transform)
+        history_micp.append(pair.micp.transform)
+        pairs.append(pair)
+    difference = np.array([p.z_difference_m for p in pairs])
+    truth = chest_toward - chest_toward.mean()
+    centred = difference - difference.mean()
+    micp_z = np.array([p.micp.translation_z for p in pairs])
+    return _BenchRow(
+        distance_m=distance_m,
+        reference_points=len(reference),
+        source_points=min(len(frames[-1]), config.max_source_points or len(frames[-1])),
+        ms_median=float(np.median(wall) * 1000),
+        ms_p90=float(np.percentile(wall, 90) * 1000),
+        cpu_ms_median=float(np.median(cpu) * 1000),
+        iterations_icp=float(np.mean([p.icp.iterations for p in pairs])),
+        iterations_micp=float(np.mean([p.micp.iterations for p in pairs])),
+        nn_queries=float(np.mean([p.nn_queries for p in pairs])),
+        device_error_mm=float(np.sqrt(np.mean((micp_z - device_z) ** 2)) * 1000),
+        respiration_corr=float(np.dot(centred, truth) / (np.linalg.norm(centred) * np.linalg.norm(truth))),
+        respiration_gain=float(np.dot(centred, truth) / np.dot(truth, truth)),
+        open3d_ms_per_iteration=_open3d_ms_per_iteration(reference, frames, config),
+    )
+
+
+def bench_micp(args: argparse.Namespace) -> int:
+    """Time ICP+MICP per frame on a rendered seated person tracked by a moving device."""
+    if args.frames < 3:
+        raise RigError(f"--frames: need at least 3 frames, got {args.frames}")
+    config = ICPConfig(max_source_points=args.max_source_points)
+    rows = [_bench_distance(d, args, config) for d in args.distances]
+    if args.json:
+        print(json.dumps({"benchmark": "micp", "config": asdict(config), "rows": [asdict(r) for r in rows]}))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(
+        title=f"ICP+MICP per frame: {args.frames} frames, device {args.speed} m/s, chest {args.breathing_mm} mm, "
+        f"noise {args.noise_mm} mm"
+    )
+    columns = ("dist m", "ref pts", "src pts", "ms med", "ms p90", "cpu ms", "its ICP", "its MICP", "NN pts",
+               "dev err mm", "resp corr", "resp gain", "o3d ms/it")
+    for column in columns:
+        table.add_column(column, justify="right")
+    for r in rows:
+        table.add_row(
+            f"{r.distance_m:.1f}", str(r.reference_points), str(r.source_points), f"{r.ms_median:.2f}",
+            f"{r.ms_p90:.2f}", f"{r.cpu_ms_median:.2f}", f"{r.iterations_icp:.1f}", f"{r.iterations_micp:.1f}",
+            f"{r.nn_queries:.0f}", f"{r.device_error_mm:.3f}", f"{r.respiration_corr:.3f}", f"{r.respiration_gain:.3f}",
+            f"{r.open3d_ms_per_iteration:.2f}",
+        )
+    Console().print(table)
+    return 0

@@ -1,0 +1,49 @@
+"""`rig bench …`: where speed and accuracy targets are measured, never in unit tests.
+
+Each benchmark lives beside the code it measures; this table is the one place
+that lists them. Every benchmark prints a rich table, or with ``--json`` one
+JSON object on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from collections.abc import Callable
+
+# name: (help, module, name of its add-arguments function, name of its runner)
+_TABLE: dict[str, tuple[str, str, str, str]] = {
+    "accuracy": ("respiration-rate error over the simulated speed × distance grid (MICP, ICP-only, direct RoI)",
+                 "rig.bench.accuracy", "add_arguments", "bench_accuracy"),
+    "speed": ("frames per second of the whole pipeline on a 60 s L515 trial, per stage",
+              "rig.bench.speed", "add_arguments", "bench_speed"),
+    "micp": ("ICP/MICP registration time and iterations on synthetic person clouds",
+             "pipeline.micp", "add_arguments", "bench_micp"),
+    "segmentation": ("person-segmentation model latency", "pipeline.segmentation_model", "add_arguments",
+                     "bench_segmentation"),
+    "uwb": ("UWB respiration-rate error against the scene truth over 0.5–5 m", "pipeline.uwb", "add_arguments",
+            "bench_uwb"),
+    "sync": ("clock synchronisation error against the simulators' true clocks", "rig.clock.bench",
+             "add_bench_sync_arguments", "bench_sync"),
+    "l515": ("L515 software-device streaming rate and latency", "drivers.l515.bench", "add_arguments", "bench_l515"),
+}
+
+
+def _lazy(module: str, attr: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(module), attr)(args)
+
+    return run
+
+
+def _arguments(module: str, attr: str) -> Callable[[argparse.ArgumentParser], None]:
+    def add(parser: argparse.ArgumentParser) -> None:
+        getattr(importlib.import_module(module), attr)(parser)
+
+    return add
+
+
+BENCHMARKS = {
+    name: (help_text, module, _arguments(module, add), _lazy(module, runner))
+    for name, (help_text, module, add, runner) in _TABLE.items()
+}
