@@ -136,6 +136,8 @@ def split_instances(mask: np.ndarray, depth_m: np.ndarray, config: SegmentationC
         if area < config.min_pixels or (parts and area < config.min_share_of_largest * parts[0].sum()):
             break
         part = (labels == label) & (depth_m > 0)
+        if part.sum() < config.min_pixels:
+            continue
         median = float(np.median(depth_m[part]))
         part &= depth_m < median + config.depth_band_m
         if probability is not None and float(probability[part].mean()) < config.min_mean_probability:

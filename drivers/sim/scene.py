@@ -86,8 +86,28 @@ class Scene:
         return self._ray_cache[key]
 
     def _cast(self, scene: o3d.t.geometry.RaycastingScene, origin: np.ndarray, dirs: np.ndarray) -> dict:
-        rays = np.hstack([np.broadcast_to(origin, dirs.shape), dirs]).astype(np.float32)
+        rays = np.empty((len(dirs), 6), np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = dirs
         return scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+
+    @staticmethod
+    def _footprint(vertices: list[np.ndarray], pose: np.ndarray, sensor: SensorModel) -> np.ndarray | None:
+        """Pixels (flat indices) whose rays can hit the given world vertices: their projected bounding box."""
+        pts = np.vstack(vertices) - pose[:3, 3]
+        cam = pts @ pose[:3, :3]
+        front = cam[:, 2] > 0.05
+        if not front.any():
+            return None
+        cam = cam[front]
+        u = cam[:, 0] / cam[:, 2] * sensor.fx + sensor.cx
+        v = cam[:, 1] / cam[:, 2] * sensor.fy + sensor.cy
+        u0, u1 = int(np.clip(np.floor(u.min()) - 2, 0, sensor.width)), int(np.clip(np.ceil(u.max()) + 3, 0, sensor.width))
+        v0, v1 = int(np.clip(np.floor(v.min()) - 2, 0, sensor.height)), int(np.clip(np.ceil(v.max()) + 3, 0, sensor.height))
+        if u1 <= u0 or v1 <= v0:
+            return None
+        uu, vv = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
+        return (vv * sensor.width + uu).ravel()
 
     def render(self, sensor: SensorModel, t: float, ideal: bool = False) -> RenderedFrame:
         """What ``sensor`` sees at true time ``t`` (ideal = no noise, dropouts or flying pixels)."""
@@ -95,26 +115,25 @@ class Scene:
         dirs = self._camera_rays(sensor) @ pose[:3, :3].T
         origin = pose[:3, 3]
         hit_static = self._cast(self._static, origin, dirs)
-        t_static = hit_static["t_hit"].numpy()
+        depth = hit_static["t_hit"].numpy()
         normals = hit_static["primitive_normals"].numpy()
         labels = np.zeros(len(dirs), np.uint8)
-        depth = t_static
-        if self.people:
+        bodies = [person.body_mesh(t) for person in self.people]
+        pixels = self._footprint([v for v, _ in bodies], pose, sensor) if bodies else None
+        if pixels is not None:
+            # Only the rays that can reach a person are cast against the (rebuilt) body meshes.
             dynamic = o3d.t.geometry.RaycastingScene()
-            ids = {}
-            for i, person in enumerate(self.people):
-                v, tri = person.body_mesh(t)
-                ids[dynamic.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(tri))] = i + 1
-            hit = self._cast(dynamic, origin, dirs)
+            lut = np.zeros(len(bodies) + 2, np.uint8)
+            for i, (v, tri) in enumerate(bodies):
+                lut[dynamic.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(tri))] = i + 1
+            hit = self._cast(dynamic, origin, dirs[pixels])
             t_dyn = hit["t_hit"].numpy()
-            closer = t_dyn < t_static
-            geom = hit["geometry_ids"].numpy()
-            lut = np.zeros(max(ids) + 2, np.uint8)
-            for gid, label in ids.items():
-                lut[gid] = label
-            labels = np.where(closer, lut[np.clip(geom, 0, len(lut) - 1)], 0).astype(np.uint8)
-            depth = np.where(closer, t_dyn, t_static)
-            normals = np.where(closer[:, None], hit["primitive_normals"].numpy(), normals)
+            closer = t_dyn < depth[pixels]
+            geom = np.clip(hit["geometry_ids"].numpy(), 0, len(lut) - 1)
+            near = pixels[closer]
+            labels[near] = lut[geom[closer]]
+            depth[near] = t_dyn[closer]
+            normals[near] = hit["primitive_normals"].numpy()[closer]
         depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
         shape = (sensor.height, sensor.width)
         depth, labels = depth.reshape(shape), labels.reshape(shape)
