@@ -327,14 +327,15 @@ class _NearestNeighbours:
     def update(self, points: np.ndarray) -> np.ndarray:
         """Index (M,) of the exact nearest reference point of each point; valid until the next update."""
         stale = _nearest_candidate(points, self.anchors, self.margin_sq, self.candidates, self.reference.points, self.index)
-        if stale.any():
-            fresh = points[stale]
+        rows = np.flatnonzero(stale)
+        if rows.size:
+            fresh = points[rows]
             indices, squared = self.reference.k_nearest(fresh, self.k)
-            self.anchors[stale] = fresh
-            self.candidates[stale] = indices
-            self.index[stale] = indices[:, 0]
-            self.margin_sq[stale] = ((np.sqrt(squared[:, -1]) - np.sqrt(squared[:, 0])) / 2) ** 2
-            self.queried += len(fresh)
+            self.anchors[rows] = fresh
+            self.candidates[rows] = indices
+            self.index[rows] = indices[:, 0]
+            self.margin_sq[rows] = ((np.sqrt(squared[:, -1]) - np.sqrt(squared[:, 0])) / 2) ** 2
+            self.queried += rows.size
         return self.index
 
 
@@ -492,14 +493,27 @@ else:  # pragma: no cover
 # --------------------------------------------------------------------------
 
 
-def _rotation_from_vector(omega: np.ndarray) -> np.ndarray:
-    """Rodrigues: the rotation by |omega| radians about omega."""
-    angle = float(np.linalg.norm(omega))
-    if angle < 1e-12:
-        return np.eye(3)
-    axis = omega / angle
-    skew = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * skew + (1.0 - math.cos(angle)) * (skew @ skew)
+def _motion_transform(motion: np.ndarray) -> np.ndarray:
+    """4x4 transform of a motion (omega, v): rotate by |omega| rad about omega (Rodrigues), then translate by v.
+
+    Written out in floats because it runs every iteration and numpy's small-array
+    overhead would triple its cost.
+    """
+    wx, wy, wz, tx, ty, tz = (float(value) for value in motion)
+    angle = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if angle < 1e-15:
+        return np.array([[1.0, 0.0, 0.0, tx], [0.0, 1.0, 0.0, ty], [0.0, 0.0, 1.0, tz], [0.0, 0.0, 0.0, 1.0]])
+    x, y, z = wx / angle, wy / angle, wz / angle
+    sin, cos = math.sin(angle), math.cos(angle)
+    one_minus_cos = 1.0 - cos
+    return np.array(
+        [
+            [cos + x * x * one_minus_cos, x * y * one_minus_cos - z * sin, x * z * one_minus_cos + y * sin, tx],
+            [y * x * one_minus_cos + z * sin, cos + y * y * one_minus_cos, y * z * one_minus_cos - x * sin, ty],
+            [z * x * one_minus_cos - y * sin, z * y * one_minus_cos + x * sin, cos + z * z * one_minus_cos, tz],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def _as_init(init: np.ndarray | None, what: str) -> np.ndarray:
@@ -576,10 +590,7 @@ class _Solver:
             )
         update = _solve_normal_equations(hessian, gradient, self.name)
         reach = source_reach + float(np.linalg.norm(self.transform[:3, 3]))  # bound on |T q| before the update
-        increment = np.eye(4)
-        increment[:3, :3] = _rotation_from_vector(update[:3])
-        increment[:3, 3] = update[3:]
-        self.transform = increment @ self.transform
+        self.transform = _motion_transform(update) @ self.transform
         self.converged = _largest_motion(update[3:], update[:3], reach) <= config.tolerance_m or self._is_cycling(
             matched.copy(), reach, config
         )
@@ -796,10 +807,7 @@ def render_seated_person(
 
 def rigid_transform(rotation_deg: tuple[float, float, float], translation_m: tuple[float, float, float]) -> np.ndarray:
     """4x4 transform from xyz rotation-vector components (degrees) and a translation."""
-    transform = np.eye(4)
-    transform[:3, :3] = _rotation_from_vector(np.radians(np.asarray(rotation_deg, dtype=np.float64)))
-    transform[:3, 3] = translation_m
-    return transform
+    return _motion_transform(np.r_[np.radians(np.asarray(rotation_deg, dtype=np.float64)), translation_m])
 
 
 def person_at(distance_m: float) -> np.ndarray:

@@ -293,7 +293,9 @@ class JsonDecoderFactory(McapDecoderFactory):
         return (lambda data: json.loads(data)) if message_encoding == "json" else None
 
 
-DECODERS = [DecoderFactory(), JsonDecoderFactory()]
+def decoders() -> list[McapDecoderFactory]:
+    """Fresh decoder factories for one reader: mcap_protobuf caches classes by schema id, which is per file."""
+    return [DecoderFactory(), JsonDecoderFactory()]
 
 
 def _stamp_ns(ts: Timestamp) -> int:
@@ -325,7 +327,7 @@ def iter_depth_frames(path: str | Path, with_truth: bool = True) -> Iterator[Dep
     pending: dict[int, dict[str, Any]] = {}
     index = 0
     with _open(path) as stream:
-        reader = make_reader(stream, decoder_factories=DECODERS)
+        reader = make_reader(stream, decoder_factories=decoders())
         try:
             for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
                 topic = channel.topic

@@ -133,7 +133,7 @@ def test_imported_confidence_and_imu_are_readable(pristine: SyntheticCapture, tm
     import_strayscanner(pristine.folder, out, show_progress=False)
     confidence, imu = [], []
     with open(out, "rb") as stream:
-        reader = make_reader(stream, decoder_factories=recording.DECODERS)
+        reader = make_reader(stream, decoder_factories=recording.decoders())
         for _s, channel, message, decoded in reader.iter_decoded_messages(topics=[TOPIC_CONFIDENCE, TOPIC_IMU]):
             if channel.topic == TOPIC_CONFIDENCE:
                 assert decoded.encoding == "mono8"
