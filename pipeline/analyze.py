@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import baselines, respiration
-from pipeline.micp import ICPConfig, PairResult, ReferenceCloud, register_pair, roi_weights
+from pipeline.micp import ICPConfig, PairResult, ReferenceCloud, constant_velocity_init, register_pair, roi_weights
 from pipeline.pointcloud import CloudConfig, person_cloud
 from pipeline.roi import RoiSpec, select_roi
 from pipeline.segmentation import (InstanceTracker, PersonInstance, SegmentationConfig, person_mask, segment_probability,
@@ -48,7 +48,8 @@ class RelockConfig:
 class PipelineConfig:
     segmentation: SegmentationConfig = SegmentationConfig()
     reference_cloud: CloudConfig = CloudConfig(max_points=20000)
-    source_cloud: CloudConfig = CloudConfig(max_points=4000)
+    source_cloud: CloudConfig = CloudConfig(max_points=2500, sor_neighbours=10)
+    """The source is thinned before SOR: ICP uses ≤ 2000 points, and SOR's cost grows with the count."""
     icp: ICPConfig = ICPConfig()
     roi: RoiSpec = RoiSpec()
     roi_weight: float = 0.2
@@ -88,6 +89,19 @@ class TargetTrack:
     """Frames whose registration failed even after re-seeding (skipped)."""
     last_icp: np.ndarray = field(default_factory=lambda: np.eye(4))
     last_micp: np.ndarray = field(default_factory=lambda: np.eye(4))
+    before_icp: np.ndarray | None = None
+    before_micp: np.ndarray | None = None
+
+    def warm_starts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Initial transforms for the next frame: the last motion repeated (constant velocity)."""
+        if self.before_icp is None or self.before_micp is None:
+            return self.last_icp, self.last_micp
+        return (constant_velocity_init(self.last_icp, self.before_icp),
+                constant_velocity_init(self.last_micp, self.before_micp))
+
+    def accept(self, pair: PairResult) -> None:
+        self.before_icp, self.before_micp = self.last_icp, self.last_micp
+        self.last_icp, self.last_micp = pair.icp.transform, pair.micp.transform
 
 
 @dataclass
@@ -234,8 +248,8 @@ class Analyzer:
     def _register(self, track: TargetTrack, source: np.ndarray) -> PairResult | None:
         """ICP and MICP from the previous frame's transforms; re-seeded if that lost lock. None: frame unusable."""
         try:
-            pair: PairResult | None = register_pair(track.reference, None, track.weights, source,
-                                                    track.last_icp, track.last_micp)
+            init_icp, init_micp = track.warm_starts()
+            pair: PairResult | None = register_pair(track.reference, None, track.weights, source, init_icp, init_micp)
         except RigError:
             pair = None
         if pair is not None and not self._lost(pair, track):
@@ -300,7 +314,7 @@ class Analyzer:
             started = self.timer.add("register", started)
             if pair is None:
                 continue
-            track.last_icp, track.last_micp = pair.icp.transform, pair.micp.transform
+            track.accept(pair)
             track.t_s.append(t_s)
             track.icp.append(pair.icp.translation)
             track.micp.append(pair.micp.translation)

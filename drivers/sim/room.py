@@ -40,8 +40,10 @@ def room_mesh(config: RoomConfig, floor_y: float, far_z: float) -> meshes.Mesh:
             meshes.box((1.45, floor_y - 0.375, far_z - 0.4), (1.2, 0.75, 0.6)),  # desk
             meshes.box((1.55, floor_y - 0.95, far_z - 0.2), (0.5, 0.35, 0.05)),  # monitor on it
             meshes.box((-1.75, floor_y - 0.9, far_z + 0.5), (0.6, 1.8, 0.45)),  # cabinet
-            meshes.cylinder((-0.9, floor_y, back - 0.5), (-0.9, floor_y - 0.45, back - 0.5), 0.18),  # pot
-            meshes.ellipsoid((-0.9, floor_y - 0.85, back - 0.5), (0.35, 0.45, 0.35)),  # plant
+            meshes.box((-0.9, floor_y - 0.2, back - 0.5), (0.4, 0.4, 0.4)),  # planter
+            *[meshes.ellipsoid((-0.9 + dx, floor_y - 0.55 - dy, back - 0.5 + dz), (r, r * 0.8, r))  # a bush
+              for dx, dy, dz, r in ((-0.25, 0.05, 0.0, 0.22), (0.2, 0.1, 0.05, 0.25), (0.0, 0.3, -0.05, 0.2),
+                                    (-0.15, 0.45, 0.1, 0.15), (0.25, 0.4, 0.0, 0.17), (0.05, 0.15, 0.2, 0.2))],
             meshes.box((0.6, floor_y - 1.0, back - 0.18), (1.4, 2.0, 0.3)),  # shelf on the back wall
         ]
     return meshes.merge(parts)
