@@ -481,9 +481,9 @@ def _normal_equations_loop(moved, matched, ref_points, ref_normals, weights_sq, 
 
 
 if numba is not None:
-    _move = numba.njit(cache=True)(_move_loop)
-    _nearest_candidate = numba.njit(cache=True)(_nearest_candidate_loop)
-    _normal_equations = numba.njit(cache=True)(_normal_equations_loop)
+    _move = numba.njit(cache=True, nogil=True)(_move_loop)
+    _nearest_candidate = numba.njit(cache=True, nogil=True)(_nearest_candidate_loop)
+    _normal_equations = numba.njit(cache=True, nogil=True)(_normal_equations_loop)
 else:  # pragma: no cover
     _move, _nearest_candidate, _normal_equations = _move_numpy, _nearest_candidate_numpy, _normal_equations_numpy
 

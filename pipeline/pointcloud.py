@@ -20,7 +20,7 @@ class CloudConfig:
     voxel_m: float = 0.0
     """Voxel size for down-sampling before SOR (0: keep every pixel)."""
     max_points: int = 6000
-    """Random subsample cap before SOR: cost stays bounded when a person fills the view."""
+    """Even subsample (every k-th pixel in image order) before SOR: cost stays bounded when a person fills the view."""
 
 
 def backproject(depth_m: np.ndarray, mask: np.ndarray, intrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -43,13 +43,12 @@ def statistical_outlier_removal(points: np.ndarray, neighbours: int, std_ratio: 
     return keep
 
 
-def person_cloud(depth_m: np.ndarray, mask: np.ndarray, intrinsics: np.ndarray, config: CloudConfig = CloudConfig(),
-                 rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+def person_cloud(depth_m: np.ndarray, mask: np.ndarray, intrinsics: np.ndarray,
+                 config: CloudConfig = CloudConfig()) -> tuple[np.ndarray, np.ndarray]:
     """The SOR-cleaned person cloud and the (v, u) pixel of each point."""
     points, pixels = backproject(depth_m, mask, intrinsics)
     if config.max_points and len(points) > config.max_points:
-        pick = (rng or np.random.default_rng(0)).choice(len(points), config.max_points, replace=False)
-        pick.sort()
+        pick = np.linspace(0, len(points) - 1, config.max_points).astype(np.int64)
         points, pixels = points[pick], pixels[pick]
     if config.voxel_m > 0 and len(points):
         _, first = np.unique(np.floor(points / config.voxel_m).astype(np.int64), axis=0, return_index=True)

@@ -36,11 +36,6 @@ class SegmentationConfig:
     width_m: tuple[float, float] = (0.15, 1.6)
     min_share_of_largest: float = 0.2
     """Components smaller than this share of the largest person are fragments (a chair, an arm)."""
-    zoom_below_px: int = 130
-    """People shorter than this in the image are segmented a second time, cropped and enlarged."""
-    zoom_height_px: int = 256
-    """Height the crop is enlarged to: the model was made for people filling a 256-pixel frame."""
-    candidate_threshold: float = 0.3
 
 
 @dataclass
@@ -73,39 +68,9 @@ def fill_dropouts(depth_m: np.ndarray) -> np.ndarray:
     return np.where(holes, smoothed, depth_m)
 
 
-def _crop_box(bbox: tuple[int, int, int, int], shape: tuple[int, int], margin: float = 0.5) -> tuple[int, int, int, int]:
-    u0, v0, u1, v1 = bbox
-    h, w = v1 - v0 + 1, u1 - u0 + 1
-    side_v, side_u = int(h * margin) + 4, int(max(w, 0.6 * h) * margin) + 4
-    return max(u0 - side_u, 0), max(v0 - side_v, 0), min(u1 + side_u, shape[1] - 1), min(v1 + side_v, shape[0] - 1)
-
-
 def segment_probability(depth_m: np.ndarray, segmenter, config: SegmentationConfig) -> np.ndarray:
-    """Person probability of a depth frame, zooming in on people too small for the model.
-
-    The model was trained on people who fill the frame. Beyond ~3 m a seated
-    person is under a hundred pixels tall, and the whole room competes for the
-    8-bit range, so the mask leaks. A second pass on an enlarged crop around
-    each small candidate, with CLAHE applied to the crop's own depth range,
-    restores the contrast the paper's enhancement is meant to give.
-    """
-    probability = segmenter.predict(model_input(depth_m, config))
-    candidates = (probability >= config.candidate_threshold).astype(np.uint8)
-    n, _, stats, _ = cv2.connectedComponentsWithStats(candidates, connectivity=8)
-    refined = probability.copy()
-    for label in range(1, n):
-        x, y, w, h, area = stats[label]
-        if area < config.min_pixels // 3 or h >= config.zoom_below_px:
-            continue
-        u0, v0, u1, v1 = _crop_box((x, y, x + w - 1, y + h - 1), depth_m.shape)
-        crop = depth_m[v0 : v1 + 1, u0 : u1 + 1]
-        scale = config.zoom_height_px / crop.shape[0]
-        size = (max(16, int(round(crop.shape[1] * scale / 16)) * 16), config.zoom_height_px)
-        enlarged = cv2.resize(crop, size, interpolation=cv2.INTER_NEAREST)
-        zoomed = segmenter.predict(model_input(enlarged, config))
-        back = cv2.resize(zoomed, (crop.shape[1], crop.shape[0]), interpolation=cv2.INTER_AREA)
-        refined[v0 : v1 + 1, u0 : u1 + 1] = back
-    return refined
+    """Person probability of a depth frame: the enhanced frame through the model at native resolution."""
+    return segmenter.predict(model_input(depth_m, config))
 
 
 def _metric_extent(part: np.ndarray, depth_m: float, intrinsics: np.ndarray | None) -> tuple[float, float]:

@@ -160,13 +160,14 @@ class RecordingWriter:
     def write_proto(self, topic: str, message: Any, log_time_ns: int, publish_time_ns: int | None = None,
                     metadata: dict[str, str] | None = None) -> None:
         channel = self._proto_channel(topic, type(message), metadata)
-        self._add(topic, channel, message.SerializeToString(), log_time_ns, publish_time_ns or log_time_ns)
+        self._add(topic, channel, message.SerializeToString(), log_time_ns,
+                  log_time_ns if publish_time_ns is None else publish_time_ns)
 
     def write_json(self, topic: str, payload: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None,
                    schema: dict[str, Any] | None = None) -> None:
         channel = self._json_channel(topic, schema or {"type": "object", "title": topic.strip("/").replace("/", ".")})
         self._add(topic, channel, json.dumps(payload, separators=(",", ":")).encode(), log_time_ns,
-                  publish_time_ns or log_time_ns)
+                  log_time_ns if publish_time_ns is None else publish_time_ns)
 
     # -- typed streams --------------------------------------------------------------------------
     def write_depth(self, depth_raw: np.ndarray, depth_unit_m: float, stamp_ns: int, log_time_ns: int | None = None,
@@ -180,7 +181,7 @@ class RecordingWriter:
             step=2 * w, data=np.ascontiguousarray(depth_raw).astype("<u2").tobytes(),
         )
         meta = {"depth_unit_m": repr(float(depth_unit_m)), "sensor": sensor}
-        self.write_proto(topic, msg, log_time_ns or stamp_ns, stamp_ns, metadata=meta)
+        self.write_proto(topic, msg, stamp_ns if log_time_ns is None else log_time_ns, stamp_ns, metadata=meta)
 
     def write_calibration(self, intrinsics: np.ndarray, width: int, height: int, stamp_ns: int,
                           frame_id: str = FRAME_LIDAR, topic: str = TOPIC_CALIBRATION,

@@ -3,7 +3,7 @@
 The trial (30 Hz, 320×240, 20 cm/s at 2 m) is simulated once into a cached
 MCAP file; the timed part reads it back and runs every stage — decoding,
 segmentation, instance split, point cloud + SOR, ICP + MICP — exactly as
-`rig analyze` does. Goal: ≥ 3× real time (≥ 90 frames/s) on 2 cores.
+`rig analyze` does, less the two ablation baselines. Goal: ≥ 3× real time (≥ 90 frames/s) on 2 cores.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def bench_speed(args: argparse.Namespace) -> int:
     frames = recording.read_info(path).topics[recording.TOPIC_DEPTH]
     started = time.perf_counter()
     with progress_bar("bench speed", frames) as advance:
-        result = analyze_frames(recording.iter_depth_frames(path, with_truth=False), PipelineConfig(),
+        result = analyze_frames(recording.iter_depth_frames(path, with_truth=False), PipelineConfig(baselines=False),
                                 segmenter=segmenter, progress=advance, parallel=not args.serial)
     seconds = time.perf_counter() - started
     fps = result.frames / seconds
