@@ -5,10 +5,11 @@ metadata), intrinsics ``foxglove.CameraCalibration``, the device pose a
 ``foxglove.FrameTransform``; simulator ground truth and pipeline outputs are JSON
 channels that Foxglove plots. Trial parameters are MCAP metadata records.
 
-Times: ``log_time`` is the host receive time, ``publish_time`` the device's
-capture time mapped onto the host timeline; both are nanoseconds on the rig's
-host timeline (``time.monotonic_ns`` of the recording host, offset to the UNIX
-epoch at the start of the trial so that Foxglove shows wall-clock times).
+Times: ``log_time`` is the sample's capture time on the synchronised host
+timeline (``time.monotonic_ns`` of the recording host, offset to the UNIX epoch
+at the start of the trial so that Foxglove shows wall-clock times);
+``publish_time`` is the device's own clock reading for the sample, so a file
+can be re-synchronised later. Foxglove orders and plots by ``log_time``.
 """
 
 from __future__ import annotations
@@ -170,9 +171,10 @@ class RecordingWriter:
                   log_time_ns if publish_time_ns is None else publish_time_ns)
 
     # -- typed streams --------------------------------------------------------------------------
-    def write_depth(self, depth_raw: np.ndarray, depth_unit_m: float, stamp_ns: int, log_time_ns: int | None = None,
+    def write_depth(self, depth_raw: np.ndarray, depth_unit_m: float, stamp_ns: int, device_time_ns: int | None = None,
                     frame_id: str = FRAME_LIDAR, sensor: str = "", topic: str = TOPIC_DEPTH) -> None:
-        """One uint16 depth image; ``stamp_ns`` is the capture time on the host timeline."""
+        """One uint16 depth image; ``stamp_ns`` is the capture time on the host timeline,
+        ``device_time_ns`` the camera's own timestamp of it (default: the same)."""
         if depth_raw.dtype != np.uint16 or depth_raw.ndim != 2:
             raise ValueError(f"depth must be a 2-D uint16 image, got {depth_raw.dtype} {depth_raw.shape}")
         h, w = depth_raw.shape
@@ -181,7 +183,7 @@ class RecordingWriter:
             step=2 * w, data=np.ascontiguousarray(depth_raw).astype("<u2").tobytes(),
         )
         meta = {"depth_unit_m": repr(float(depth_unit_m)), "sensor": sensor}
-        self.write_proto(topic, msg, stamp_ns if log_time_ns is None else log_time_ns, stamp_ns, metadata=meta)
+        self.write_proto(topic, msg, stamp_ns, stamp_ns if device_time_ns is None else device_time_ns, metadata=meta)
 
     def write_calibration(self, intrinsics: np.ndarray, width: int, height: int, stamp_ns: int,
                           frame_id: str = FRAME_LIDAR, topic: str = TOPIC_CALIBRATION,
@@ -330,7 +332,8 @@ def iter_depth_frames(path: str | Path, with_truth: bool = True) -> Iterator[Dep
     with _open(path) as stream:
         reader = make_reader(stream, decoder_factories=decoders())
         try:
-            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
+            # File order: the writer puts each frame's calibration, pose and truth before its depth.
+            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=False):
                 topic = channel.topic
                 if topic == TOPIC_CALIBRATION:
                     intrinsics = np.asarray(decoded.K, float).reshape(3, 3)
@@ -340,15 +343,15 @@ def iter_depth_frames(path: str | Path, with_truth: bool = True) -> Iterator[Dep
                     pose[:3, :3] = _matrix_from_quaternion(r.x, r.y, r.z, r.w)
                     pose[:3, 3] = [decoded.translation.x, decoded.translation.y, decoded.translation.z]
                 elif topic == TOPIC_TRUTH:
-                    pending.setdefault(message.publish_time, {})["truth"] = decoded
+                    pending.setdefault(message.log_time, {})["truth"] = decoded
                 elif topic == TOPIC_INSTANCES:
-                    pending.setdefault(message.publish_time, {})["instances"] = np.frombuffer(
+                    pending.setdefault(message.log_time, {})["instances"] = np.frombuffer(
                         decoded.data, np.uint8).reshape(decoded.height, decoded.width)
                 elif topic == TOPIC_DEPTH:
                     where = f"{path}: depth frame {index}"
                     if intrinsics is None:
                         raise RigError(f"{where}: no camera calibration before it (topic {TOPIC_CALIBRATION})")
-                    extra = pending.pop(message.publish_time, {})
+                    extra = pending.pop(message.log_time, {})
                     yield DepthFrame(
                         index=index, stamp_ns=_stamp_ns(decoded.timestamp), depth_m=_decode_depth(decoded, unit, where),
                         intrinsics=intrinsics, world_from_device=pose, truth=(extra.get("truth") or {}).get("people"),

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.sim.clock import TransportDelay
+from drivers.sim.clock import DeviceClock
 from drivers.sim.scene import Scene, scene_for_trial
 from drivers.sim.sensors import SENSORS, SensorModel
 from rig import recording
@@ -86,7 +86,7 @@ def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None =
     sensor: SensorModel = SENSORS[trial.sensor]
     scene = build_scene(trial)
     start = time.time_ns() if start_ns is None else start_ns
-    delay = TransportDelay(mean_s=0.004, jitter_s=0.002, seed=trial.seed)
+    camera_clock = DeviceClock(offset_s=float(np.random.default_rng(trial.seed).uniform(100, 1000)), drift_ppm=40.0)
     n_frames = int(np.floor(trial.duration_s * trial.rate_hz))
     with recording.RecordingWriter(output) as writer:
         writer.add_metadata("trial", {
@@ -108,6 +108,6 @@ def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None =
                 }, stamp)
                 writer.write_labels(frame.instances, stamp)
                 writer.write_depth(sensor.to_raw(frame.depth_m), sensor.depth_unit_m, stamp,
-                                   log_time_ns=stamp + int(delay.sample() * 1e9), sensor=sensor.name)
+                                   device_time_ns=int(round(camera_clock.device_time(t) * 1e9)), sensor=sensor.name)
                 advance()
     return output

@@ -49,7 +49,7 @@ def test_depth_and_pose_round_trip_exactly(tmp_path):
     with recording.RecordingWriter(path) as w:
         w.write_calibration(k, 64, 48, 5)
         w.write_pose(pose, 5)
-        w.write_depth(raw, 0.001, 5, log_time_ns=6)
+        w.write_depth(raw, 0.001, 5, device_time_ns=6)
     (frame,) = recording.iter_depth_frames(path)
     assert np.array_equal(np.round(frame.depth_m / 0.001).astype(np.uint16), raw)
     assert np.allclose(frame.world_from_device, pose, atol=1e-9)
