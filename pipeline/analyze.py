@@ -65,6 +65,9 @@ class PipelineConfig:
     """ONNX model path or ModelSpec; None: the default model from `rig models build`."""
     truth_masks: bool = False
     """Use the simulator's instance masks instead of the model (isolates the later stages in benchmarks)."""
+    reference_after_frames: int = 5
+    """A person's reference (the paper's first frame) is the frame in which they have been seen this many
+    times: the first sighting's mask is often incomplete."""
     min_track_share: float = 0.3
     """A target must be seen in this share of the frames to be reported (drops segmentation flukes)."""
     baselines: bool = True
@@ -187,9 +190,10 @@ def _relative_pose(a: np.ndarray, b: np.ndarray) -> float:
 class Analyzer:
     """Feed frames with :meth:`process`, then :meth:`result`. One instance per recording."""
 
-    def __init__(self, config: PipelineConfig = PipelineConfig(), segmenter: Any = None) -> None:
+    def __init__(self, config: PipelineConfig = PipelineConfig(), segmenter: Any = None, load_model: bool = True) -> None:
+        """``load_model=False``: masks come from elsewhere (a segmentation process) via :meth:`process`."""
         self.config = config
-        if segmenter is None and not config.truth_masks:
+        if segmenter is None and not config.truth_masks and load_model:
             from pipeline.segmentation_model import PersonSegmenter
 
             segmenter = PersonSegmenter(config.model)
@@ -202,6 +206,8 @@ class Analyzer:
         self.first_stamp: int | None = None
         self.last_stamp: int | None = None
         self.warnings: list[str] = []
+        self._probability: np.ndarray | None = None
+        self._seen: dict[int, int] = {}
 
     # -- stage 1: who is where ----------------------------------------------------------------
     def segment(self, frame: DepthFrame) -> list[np.ndarray]:
@@ -217,6 +223,9 @@ class Analyzer:
             self.timer.add("segment", started)
             return parts
         probability = segment_probability(frame.depth_m, self.segmenter, cfg)
+        if self._probability is not None and self._probability.shape == probability.shape and cfg.temporal_weight < 1:
+            probability = cfg.temporal_weight * probability + (1 - cfg.temporal_weight) * self._probability
+        self._probability = probability
         started = self.timer.add("segment", started)
         parts = split_instances(person_mask(probability, frame.depth_m, cfg), frame.depth_m, cfg, probability,
                                frame.intrinsics)
@@ -293,6 +302,9 @@ class Analyzer:
             return
         for inst in instances:
             track = self.tracks.get(inst.track_id)
+            self._seen[inst.track_id] = self._seen.get(inst.track_id, 0) + 1
+            if track is None and self._seen[inst.track_id] < self.config.reference_after_frames:
+                continue
             if track is None:
                 started = time.perf_counter()
                 new = self._start_track(inst, frame)
@@ -354,25 +366,70 @@ class Analyzer:
         return AnalysisResult(self.frames, duration, results, self.frames_without_person, stage_ms, warnings)
 
 
+_worker: "Analyzer | None" = None
+
+
+def _start_worker(config: PipelineConfig) -> None:
+    """Pool initializer: each segmentation process loads the model once."""
+    global _worker
+    _worker = Analyzer(config)
+
+
+def _segment_in_worker(frame: DepthFrame) -> tuple[list[np.ndarray], dict[str, float]]:
+    assert _worker is not None
+    before = dict(_worker.timer.total)
+    parts = _worker.segment(frame)
+    return parts, {k: v - before.get(k, 0.0) for k, v in _worker.timer.total.items()}
+
+
+def _slim(frame: DepthFrame) -> DepthFrame:
+    """What segmentation needs of a frame, to keep inter-process copies small."""
+    return DepthFrame(index=frame.index, stamp_ns=frame.stamp_ns, depth_m=frame.depth_m, intrinsics=frame.intrinsics,
+                      instances=frame.instances)
+
+
 def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = PipelineConfig(), segmenter: Any = None,
-                   progress: Any = None, parallel: bool = True) -> AnalysisResult:
+                   progress: Any = None, parallel: bool | str = True) -> AnalysisResult:
     """Run the pipeline over ``frames``.
 
-    With ``parallel``, segmentation of frame k + 1 runs in a worker thread
-    while frame k is registered (onnxruntime and Open3D release the GIL), so
-    two cores are both busy.
+    ``parallel``: ``False`` runs every stage in turn; ``"thread"`` (or ``True``)
+    segments frame k + 1 in a worker thread while frame k is registered;
+    ``"process"`` segments up to a few frames ahead in a separate process, so
+    the two halves of the pipeline do not share one interpreter lock — the
+    fastest on two cores for long recordings (it costs ~1 s to start).
     """
-    analyzer = Analyzer(config, segmenter)
+    analyzer = Analyzer(config, segmenter, load_model=parallel != "process")
     tick = progress or (lambda: None)
     if not parallel:
         for frame in frames:
             analyzer.process(frame)
             tick()
         return analyzer.result()
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="segment") as pool:
+    if parallel == "process":
+        import multiprocessing as mp
+        from collections import deque
+
+        def finish_oldest() -> None:
+            done, job = in_flight.popleft()
+            parts, timing = job.get()
+            for stage, seconds in timing.items():
+                analyzer.timer.total[stage] = analyzer.timer.total.get(stage, 0.0) + seconds
+            analyzer.process(done, parts)
+            tick()
+
+        with mp.get_context("forkserver").Pool(1, initializer=_start_worker, initargs=(config,)) as pool:
+            in_flight: deque = deque()
+            for frame in frames:
+                in_flight.append((frame, pool.apply_async(_segment_in_worker, (_slim(frame),))))
+                while len(in_flight) > 4 or (in_flight and in_flight[0][1].ready()):
+                    finish_oldest()
+            while in_flight:
+                finish_oldest()
+        return analyzer.result()
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="segment") as threads:
         pending: tuple[DepthFrame, Future] | None = None
         for frame in frames:
-            ahead = pool.submit(analyzer.segment, frame)
+            ahead = threads.submit(analyzer.segment, frame)
             if pending is not None:
                 analyzer.process(pending[0], pending[1].result())
                 tick()

@@ -34,6 +34,15 @@ class SegmentationConfig:
     height_m: tuple[float, float] = (0.55, 2.3)
     """Plausible vertical extent of a (possibly cropped) person, metres."""
     width_m: tuple[float, float] = (0.15, 1.6)
+    temporal_weight: float = 0.5
+    """Weight of the newest frame in the running average of the model's probability (1: no averaging).
+    The model's mask of a small, far person flickers from frame to frame; the device moves the person
+    by well under a pixel between frames, so averaging steadies the mask without smearing it."""
+    completion_step_m: float = 0.05
+    """Mask completion: neighbouring pixels closer than this in depth belong to the same surface."""
+    completion_grow: tuple[float, float, float] = (0.4, 0.25, 0.1)
+    """How far completion may reach beyond the model's box, as shares of its size: up, sideways, down.
+    Up finds a missed head, sideways the arms; down stays small so the floor at the feet is not taken."""
     min_share_of_largest: float = 0.2
     """Components smaller than this share of the largest person are fragments (a chair, an arm)."""
 
@@ -73,6 +82,43 @@ def segment_probability(depth_m: np.ndarray, segmenter, config: SegmentationConf
     return segmenter.predict(model_input(depth_m, config))
 
 
+def _cut_at_depth_edges(region: np.ndarray, depth_m: np.ndarray, step_m: float) -> np.ndarray:
+    """The region with pixels removed where depth jumps by more than ``step_m`` to the left or upper neighbour."""
+    d = np.where(region, depth_m, 0.0).astype(np.float32)
+    cut = region.copy()
+    cut[:, 1:] &= ~(np.abs(np.diff(d, axis=1)) > step_m)
+    cut[1:, :] &= ~(np.abs(np.diff(d, axis=0)) > step_m)
+    return cut
+
+
+def complete_by_depth(part: np.ndarray, depth_m: np.ndarray, config: SegmentationConfig) -> np.ndarray:
+    """Grow a person mask over the depth surface it lies on, within a box around it.
+
+    An RGB model on depth misses parts of small, far people (a head, an arm);
+    those parts are still joined to the body by smooth depth. Pixels reachable
+    from the mask without crossing a depth step, within the mask's depth band
+    and a box grown mostly upward, are added.
+    """
+    vs, us = np.nonzero(part)
+    if not len(vs):
+        return part
+    h, w = vs.max() - vs.min() + 1, us.max() - us.min() + 1
+    up, side, down = config.completion_grow
+    v0, v1 = max(int(vs.min() - up * h), 0), min(int(vs.max() + down * h), part.shape[0] - 1)
+    u0, u1 = max(int(us.min() - side * w), 0), min(int(us.max() + side * w), part.shape[1] - 1)
+    window = (slice(v0, v1 + 1), slice(u0, u1 + 1))
+    seed, depth = part[window], depth_m[window]
+    median = float(np.median(depth[seed]))
+    region = (depth > 0) & (np.abs(depth - median) < config.depth_band_m)
+    cut = _cut_at_depth_edges(region | seed, fill_dropouts(depth), config.completion_step_m)
+    n, labels = cv2.connectedComponents(cut.astype(np.uint8), connectivity=8)
+    touching = np.unique(labels[seed & cut])
+    grown = np.isin(labels, touching[touching > 0]) & region
+    out = part.copy()
+    out[window] |= grown
+    return out
+
+
 def _metric_extent(part: np.ndarray, depth_m: float, intrinsics: np.ndarray | None) -> tuple[float, float]:
     """Approximate width and height (m) of an image region at a depth, by the pinhole model."""
     vs, us = np.nonzero(part)
@@ -107,6 +153,7 @@ def split_instances(mask: np.ndarray, depth_m: np.ndarray, config: SegmentationC
         part &= depth_m < median + config.depth_band_m
         if probability is not None and float(probability[part].mean()) < config.min_mean_probability:
             continue
+        part = complete_by_depth(part, depth_m, config)
         if intrinsics is not None:
             width, height = _metric_extent(part, median, intrinsics)
             if not (config.width_m[0] <= width <= config.width_m[1] and config.height_m[0] <= height <= config.height_m[1]):

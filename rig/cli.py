@@ -114,9 +114,13 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     bsub = p.add_subparsers(dest="bench_name", required=True)
     from rig.bench import BENCHMARKS
 
+    # Each benchmark declares its own options (--json among them) in the module it measures;
+    # importing those is slow, so it happens only when the command line is a `bench` one.
+    wanted = _ARGV[1] if len(_ARGV) > 1 and _ARGV[0] == "bench" else None
     for name, (help_text, module, add_arguments, runner) in BENCHMARKS.items():
         b = bsub.add_parser(name, help=help_text)
-        add_arguments(b)  # each benchmark declares its own options, --json among them
+        if name == wanted:
+            add_arguments(b)
         b.set_defaults(func=runner)
 
 
@@ -133,6 +137,101 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_devices(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("devices", help="list and probe attached L515s, X4M05 radars and robot bases (--sim: the simulators)")
+    p.add_argument("--sim", action="store_true",
+                   help="start the simulated L515, X4M05 and robot base (one scene) and probe those instead")
+    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
+    p.add_argument("--timeout", type=float, default=5.0, help="each probe's timeout, s (default 5)")
+    p.add_argument("--scan-timeout", type=float, default=None,
+                   help="BLE scan duration, s (default 3; 1 with --sim, whose base advertises every 20 ms)")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.devices import cli_devices
+
+        return cli_devices(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_sessions(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sessions", help="the session archive: list, show, verify, export (and create, add)")
+
+    from rig.archive import add_arguments
+
+    add_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.archive import run_sessions
+
+        return run_sessions(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_score(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("score", help="LiDAR respiration against the UWB reference (a recording or a session)")
+    p.add_argument("target", help="an .mcap recording, or a session id in the archive (scores every trial)")
+    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
+    p.add_argument("--root", default=None, help="archive root (default: $RIG_RECORDINGS or ./recordings)")
+    p.add_argument("--truth-masks", action="store_true", help="use the simulator's masks instead of segmentation")
+    p.add_argument("--window", type=float, default=None, help="rate window, s (default 20)")
+    p.add_argument("--hop", type=float, default=None, help="rate window hop, s (default 2)")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.score import run_score
+
+        return run_score(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_record(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("record", help="record a trial: every device stream into one crash-safe MCAP")
+    p.add_argument("--sim", action="store_true", help="the three simulators on one scene (L515, X4M05, robot base)")
+    p.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    p.add_argument("-o", "--output", default=None, help="the .mcap to write (default: recordings/sim-<time>.mcap)")
+    p.add_argument("--distance", type=float, default=2.0, help="simulated person's distance, m")
+    p.add_argument("--speed", type=float, default=0.0, help="drive the base back and forth at this speed, m/s (0: still)")
+    p.add_argument("--span", type=float, default=0.3, help="travel of the back-and-forth motion, m")
+    p.add_argument("--color", action="store_true", help="also record the L515 colour camera on /lidar/color")
+    p.add_argument("--participant", default="S01", help="participant pseudonym for the trial metadata")
+    p.add_argument("--seed", type=int, default=1)
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.record.session import cli_record
+
+        return cli_record(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_inspect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("inspect", help="summarise a recording: topics, counts, rates, gaps, drops, clock sync, metadata")
+    p.add_argument("file", help="an .mcap recording")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.record.recover import cli_inspect
+
+        return cli_inspect(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_recover(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("recover", help="turn a killed recorder's MCAP (no summary) into a valid file")
+    p.add_argument("file", help="the damaged .mcap")
+    p.add_argument("-o", "--output", default=None, help="where to write (default: FILE.recovered.mcap)")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.record.recover import cli_recover
+
+        return cli_recover(args)
+
+    p.set_defaults(func=run)
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_models,
     _add_simulate,
@@ -140,10 +239,22 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_bench,
     _add_demo,
     _add_import,
+    _add_devices,
+    _add_sessions,
+    _add_score,
+    _add_record,
+    _add_inspect,
+    _add_recover,
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+_ARGV: list[str] = []
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; ``argv`` (default: sys.argv) decides which benchmark's options are loaded."""
+    global _ARGV
+    _ARGV = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")][:2]
     parser = argparse.ArgumentParser(
         prog="rig",
         description="lidar-rig: contactless respiration sensing with a moving LiDAR (ICP/MICP).",
@@ -156,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING,

@@ -1,0 +1,515 @@
+"""The session archive: ``<root>/<date>/<session>/<trial>.mcap`` and a SQLite catalog of them.
+
+The catalog (``<root>/catalog.sqlite``) knows every session (participant pseudonym, protocol,
+conditions, devices) and trial (file, sha256, duration, devices, completeness, scores), so a
+study can be queried, re-verified byte for byte, and exported without opening the recordings.
+The root is ``$RIG_RECORDINGS`` or ``./recordings`` unless given.
+
+Participants appear only by pseudonym: :func:`validate_pseudonym` rejects what looks like a name
+or an e-mail address before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import hashlib
+import json
+import os
+import re
+import shutil
+import sqlite3
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from rig.errors import RigError
+
+if TYPE_CHECKING:
+    from rig.recording import RecordingInfo
+
+# rig.recording (mcap, protobuf, numpy) is imported where files are read, so that building
+# the CLI parser (which declares `rig sessions` from here) stays fast.
+
+SCHEMA_VERSION = 1
+CATALOG_NAME = "catalog.sqlite"
+MANIFEST_NAME = "manifest.json"
+STATUSES = ("complete", "aborted", "recovered")
+ENV_ROOT = "RIG_RECORDINGS"
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS schema_version (version INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS sessions (
+    id TEXT PRIMARY KEY,
+    date TEXT NOT NULL,
+    participant TEXT NOT NULL,
+    protocol TEXT NOT NULL,
+    conditions TEXT NOT NULL DEFAULT '{}',
+    devices TEXT NOT NULL DEFAULT '[]',
+    notes TEXT NOT NULL DEFAULT '',
+    created_at TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS trials (
+    id TEXT PRIMARY KEY,
+    session_id TEXT NOT NULL REFERENCES sessions(id),
+    name TEXT NOT NULL,
+    path TEXT NOT NULL UNIQUE,
+    sha256 TEXT NOT NULL,
+    size_bytes INTEGER NOT NULL,
+    duration_s REAL,
+    devices TEXT NOT NULL DEFAULT '[]',
+    conditions TEXT NOT NULL DEFAULT '{}',
+    status TEXT NOT NULL CHECK (status IN ('complete', 'aborted', 'recovered')),
+    scores TEXT,
+    added_at TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS trials_by_session ON trials(session_id);
+"""
+
+_NAME_PART = r"[A-Z][a-z]+"
+_LOOKS_LIKE_NAME = re.compile(rf"^{_NAME_PART}(?:[ ._-]+{_NAME_PART})+$")
+_PSEUDONYM = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def validate_pseudonym(participant: str) -> str:
+    """The pseudonym itself, or RigError if it could identify a person.
+
+    A pseudonym is a code such as ``P07`` or ``S01-b``: letters, digits, ``-``, ``_``, at least one
+    digit, at most 32 characters. Two capitalised words (``Jane Doe``, ``Jane_Doe``) and e-mail
+    addresses get their own messages, since they are the usual slips.
+    """
+    if "@" in participant:
+        raise RigError(f"participant {participant!r} looks like an e-mail address; use a pseudonym such as P07")
+    if _LOOKS_LIKE_NAME.match(participant.strip()):
+        raise RigError(f"participant {participant!r} looks like a person's name; use a pseudonym such as P07")
+    if not _PSEUDONYM.match(participant) or not any(c.isdigit() for c in participant):
+        raise RigError(f"participant {participant!r} is not a pseudonym: use letters, digits, '-' or '_' "
+                       "with at least one digit (e.g. P07)")
+    return participant
+
+
+def _safe_name(value: str, what: str) -> str:
+    """A path component: no separators, no leading dot (it becomes a folder or file name)."""
+    if not _SAFE_NAME.match(value):
+        raise RigError(f"{what} {value!r}: use letters, digits, '.', '-' or '_' (it becomes a file name)")
+    return value
+
+
+def default_root() -> Path:
+    return Path(os.environ.get(ENV_ROOT) or "recordings")
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def recording_duration_s(path: Path) -> float | None:
+    """First to last message time from the MCAP summary statistics (None if it has none)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as stream:
+        try:
+            summary = make_reader(stream).get_summary()
+        except McapError as exc:
+            raise RigError(f"{path}: corrupt MCAP ({exc})") from exc
+    stats = summary.statistics if summary is not None else None
+    if stats is None or stats.message_count == 0:
+        return None
+    return (stats.message_end_time - stats.message_start_time) * 1e-9
+
+
+def devices_of(info: RecordingInfo) -> list[str]:
+    """Which devices a recording holds data from, by topic prefix (``/lidar/…`` → ``lidar``, sensor named)."""
+    devices = set()
+    sensor = info.metadata.get("trial", {}).get("sensor")
+    for topic, count in info.topics.items():
+        head = topic.strip("/").split("/")[0]
+        if count and head not in ("tf", "sim", "pipeline", ""):
+            devices.add(f"{head}:{sensor}" if head == "lidar" and sensor else head)
+    return sorted(devices)
+
+
+@dataclass(frozen=True)
+class Session:
+    id: str
+    date: str
+    participant: str
+    protocol: str
+    conditions: dict[str, Any]
+    devices: list[str]
+    notes: str
+    created_at: str
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Trial:
+    id: str
+    session_id: str
+    name: str
+    path: str
+    """Relative to the archive root."""
+    sha256: str
+    size_bytes: int
+    duration_s: float | None
+    devices: list[str]
+    conditions: dict[str, Any]
+    status: str
+    scores: dict[str, Any] | None
+    added_at: str
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One verification failure: the trial and what is wrong with its file."""
+
+    trial_id: str
+    path: Path
+    kind: str
+    """missing | modified | unreadable"""
+    detail: str
+
+    def line(self) -> str:
+        return f"{self.kind}: {self.path} (trial {self.trial_id}): {self.detail}"
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _parse_condition_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def parse_conditions(pairs: list[str] | None) -> dict[str, Any]:
+    """``["speed_m_s=0.2", "room=lab"]`` → ``{"speed_m_s": 0.2, "room": "lab"}`` (values JSON if they parse)."""
+    out: dict[str, Any] = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise RigError(f"--condition {pair!r}: expected key=value")
+        out[key] = _parse_condition_value(value)
+    return out
+
+
+def _matches(conditions: dict[str, Any], wanted: dict[str, Any]) -> bool:
+    """Every wanted key present with an equal value (numbers compare as numbers, else as text)."""
+    for key, value in wanted.items():
+        if key not in conditions:
+            return False
+        have = conditions[key]
+        if have != value and str(have) != str(value):
+            return False
+    return True
+
+
+class Archive:
+    """The catalog and the files under one root. Cheap to construct; one SQLite connection each."""
+
+    def __init__(self, root: str | Path | None = None) -> None:
+        self.root = Path(root) if root is not None else default_root()
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.catalog_path = self.root / CATALOG_NAME
+        try:
+            self.db = sqlite3.connect(self.catalog_path, timeout=10.0)
+            self.db.row_factory = sqlite3.Row
+            self._migrate()
+        except sqlite3.DatabaseError as exc:
+            raise RigError(f"{self.catalog_path}: not a usable catalog ({exc})") from exc
+
+    def _migrate(self) -> None:
+        with self.db:
+            self.db.executescript(_SCHEMA)
+            row = self.db.execute("SELECT max(version) AS v FROM schema_version").fetchone()
+            if row["v"] is None:
+                self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
+            elif row["v"] > SCHEMA_VERSION:
+                raise RigError(f"{self.catalog_path}: catalog schema version {row['v']} is newer than this rig's "
+                               f"({SCHEMA_VERSION}); update lidar-rig")
+
+    def close(self) -> None:
+        self.db.close()
+
+    def __enter__(self) -> "Archive":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- sessions ------------------------------------------------------------------------------
+    def create_session(self, participant: str, protocol: str, conditions: dict[str, Any] | None = None,
+                       devices: list[str] | None = None, notes: str = "", date: str | None = None) -> Session:
+        """A new session ``<date>_<participant>_<protocol>_<n>``; its folder is ``<root>/<date>/<id>/``."""
+        validate_pseudonym(participant)
+        _safe_name(protocol, "protocol")
+        date = date or dt.date.today().isoformat()
+        try:
+            dt.date.fromisoformat(date)
+        except ValueError as exc:
+            raise RigError(f"session date {date!r}: expected YYYY-MM-DD") from exc
+        prefix = f"{date}_{participant}_{protocol}_"
+        taken = self.db.execute("SELECT count(*) AS n FROM sessions WHERE id LIKE ?", (prefix + "%",)).fetchone()["n"]
+        session_id = f"{prefix}{taken + 1}"
+        with self.db:
+            self.db.execute(
+                "INSERT INTO sessions(id, date, participant, protocol, conditions, devices, notes, created_at) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (session_id, date, participant, protocol, json.dumps(conditions or {}), json.dumps(devices or []),
+                 notes, _now()))
+        (self.root / date / session_id).mkdir(parents=True, exist_ok=True)
+        return self.session(session_id)
+
+    def session(self, session_id: str) -> Session:
+        row = self.db.execute("SELECT * FROM sessions WHERE id = ?", (session_id,)).fetchone()
+        if row is None:
+            raise RigError(f"session {session_id!r} is not in the catalog {self.catalog_path}")
+        return Session(row["id"], row["date"], row["participant"], row["protocol"], json.loads(row["conditions"]),
+                       json.loads(row["devices"]), row["notes"], row["created_at"])
+
+    def sessions(self, participant: str | None = None, protocol: str | None = None,
+                 conditions: dict[str, Any] | None = None) -> list[Session]:
+        """Sessions matching every filter; a condition matches the session's or any of its trials'."""
+        rows = self.db.execute(
+            "SELECT id FROM sessions WHERE (? IS NULL OR participant = ?) AND (? IS NULL OR protocol = ?) ORDER BY id",
+            (participant, participant, protocol, protocol)).fetchall()
+        found = [self.session(r["id"]) for r in rows]
+        if not conditions:
+            return found
+        return [s for s in found if _matches(s.conditions, conditions)
+                or any(_matches({**s.conditions, **t.conditions}, conditions) for t in self.trials(s.id))]
+
+    # -- trials --------------------------------------------------------------------------------
+    def session_dir(self, session: Session) -> Path:
+        return self.root / session.date / session.id
+
+    def add_trial(self, session_id: str, path: str | Path, name: str | None = None, status: str = "complete",
+                  move: bool = False) -> Trial:
+        """Register a recording under a session, copying (or moving) it to ``<session dir>/<name>.mcap``.
+
+        Reads its metadata, devices and duration (a file that cannot be read is refused) and its sha256.
+        """
+        from rig import recording
+
+        session = self.session(session_id)
+        source = Path(path)
+        if status not in STATUSES:
+            raise RigError(f"trial status {status!r}: expected one of {', '.join(STATUSES)}")
+        info = recording.read_info(source)
+        name = _safe_name(name or source.stem, "trial name")
+        target = self.session_dir(session) / f"{name}.mcap"
+        if self.db.execute("SELECT 1 FROM trials WHERE id = ?", (f"{session.id}/{name}",)).fetchone():
+            raise RigError(f"trial {name!r} already exists in session {session.id}")
+        if source.resolve() != target.resolve():
+            if target.exists():
+                raise RigError(f"{target}: exists but is not in the catalog; remove it or choose another trial name")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            (shutil.move if move else shutil.copy2)(source, target)
+        trial_conditions = {k: v for k, v in info.metadata.get("trial", {}).items()
+                            if k not in ("protocol", "source", "truth_mean_rate_bpm")}
+        relative = target.relative_to(self.root).as_posix()
+        with self.db:
+            self.db.execute(
+                "INSERT INTO trials(id, session_id, name, path, sha256, size_bytes, duration_s, devices, conditions, "
+                "status, scores, added_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, NULL, ?)",
+                (f"{session.id}/{name}", session.id, name, relative, sha256_of(target), target.stat().st_size,
+                 recording_duration_s(target), json.dumps(devices_of(info)), json.dumps(trial_conditions), status,
+                 _now()))
+        return self.trial(f"{session.id}/{name}")
+
+    def trial(self, trial_id: str) -> Trial:
+        row = self.db.execute("SELECT * FROM trials WHERE id = ?", (trial_id,)).fetchone()
+        if row is None:
+            raise RigError(f"trial {trial_id!r} is not in the catalog {self.catalog_path}")
+        return self._trial(row)
+
+    @staticmethod
+    def _trial(row: sqlite3.Row) -> Trial:
+        return Trial(row["id"], row["session_id"], row["name"], row["path"], row["sha256"], row["size_bytes"],
+                     row["duration_s"], json.loads(row["devices"]), json.loads(row["conditions"]), row["status"],
+                     json.loads(row["scores"]) if row["scores"] else None, row["added_at"])
+
+    def trials(self, session: str | None = None, status: str | None = None) -> list[Trial]:
+        rows = self.db.execute(
+            "SELECT * FROM trials WHERE (? IS NULL OR session_id = ?) AND (? IS NULL OR status = ?) ORDER BY id",
+            (session, session, status, status)).fetchall()
+        return [self._trial(r) for r in rows]
+
+    def trial_path(self, trial: Trial) -> Path:
+        return self.root / trial.path
+
+    def find_trial(self, path: str | Path) -> Trial | None:
+        """The trial whose file is ``path``, if it lies in this archive."""
+        try:
+            relative = Path(path).resolve().relative_to(self.root.resolve()).as_posix()
+        except ValueError:
+            return None
+        row = self.db.execute("SELECT * FROM trials WHERE path = ?", (relative,)).fetchone()
+        return self._trial(row) if row else None
+
+    def mark_trial(self, trial_id: str, status: str) -> Trial:
+        """Set completeness (``complete`` / ``aborted`` / ``recovered``)."""
+        if status not in STATUSES:
+            raise RigError(f"trial status {status!r}: expected one of {', '.join(STATUSES)}")
+        self.trial(trial_id)
+        with self.db:
+            self.db.execute("UPDATE trials SET status = ? WHERE id = ?", (status, trial_id))
+        return self.trial(trial_id)
+
+    def set_scores(self, trial_id: str, scores: dict[str, Any]) -> Trial:
+        self.trial(trial_id)
+        with self.db:
+            self.db.execute("UPDATE trials SET scores = ? WHERE id = ?", (json.dumps(scores), trial_id))
+        return self.trial(trial_id)
+
+    # -- integrity and export ------------------------------------------------------------------
+    def verify(self, session: str | None = None) -> list[Problem]:
+        """Re-read every trial file (of one session, or all): missing, modified (sha256) or unreadable."""
+        from rig import recording
+
+        if session is not None:
+            self.session(session)
+        problems = []
+        for trial in self.trials(session):
+            path = self.trial_path(trial)
+            if not path.is_file():
+                problems.append(Problem(trial.id, path, "missing", "no such file"))
+                continue
+            digest = sha256_of(path)
+            if digest != trial.sha256:
+                problems.append(Problem(trial.id, path, "modified",
+                                        f"sha256 {digest[:12]}… differs from the catalog's {trial.sha256[:12]}…"))
+                continue
+            try:
+                recording.read_info(path)
+            except RigError as exc:
+                problems.append(Problem(trial.id, path, "unreadable", str(exc)))
+        return problems
+
+    def manifest(self, session_id: str) -> dict[str, Any]:
+        session = self.session(session_id)
+        return {"schema_version": SCHEMA_VERSION, "exported_at": _now(), "session": session.to_json(),
+                "trials": [t.to_json() | {"file": Path(t.path).name} for t in self.trials(session_id)]}
+
+    def export(self, session_id: str, output: str | Path) -> Path:
+        """The session's files, their ``.score.json`` and a ``manifest.json`` into a folder or a ``.zip``."""
+        problems = self.verify(session_id)
+        if problems:
+            raise RigError(f"session {session_id}: {len(problems)} file(s) fail verification, first: {problems[0].line()}")
+        manifest = self.manifest(session_id)
+        files = []
+        for trial in self.trials(session_id):
+            path = self.trial_path(trial)
+            files.append(path)
+            score = path.with_name(path.stem + ".score.json")
+            if score.exists():
+                files.append(score)
+        output = Path(output)
+        text = json.dumps(manifest, indent=1)
+        if output.suffix == ".zip":
+            output.parent.mkdir(parents=True, exist_ok=True)
+            with zipfile.ZipFile(output, "w", compression=zipfile.ZIP_STORED) as archive:  # MCAP is zstd already
+                archive.writestr(f"{session_id}/{MANIFEST_NAME}", text)
+                for path in files:
+                    archive.write(path, f"{session_id}/{path.name}")
+            return output
+        folder = output / session_id
+        folder.mkdir(parents=True, exist_ok=True)
+        for path in files:
+            shutil.copy2(path, folder / path.name)
+        (folder / MANIFEST_NAME).write_text(text)
+        return folder
+
+
+# -- CLI: rig sessions … ---------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options and sub-commands of ``rig sessions``."""
+    parser.add_argument("--root", default=None, help=f"archive root (default: ${ENV_ROOT} or ./recordings)")
+    sub = parser.add_subparsers(dest="sessions_cmd", required=True)
+    ls = sub.add_parser("list", help="sessions, filtered")
+    ls.add_argument("--participant")
+    ls.add_argument("--protocol")
+    ls.add_argument("--condition", action="append", metavar="KEY=VALUE",
+                    help="session or trial condition (repeatable; all must match)")
+    ls.add_argument("--json", action="store_true")
+    show = sub.add_parser("show", help="one session with its trials")
+    show.add_argument("session")
+    show.add_argument("--json", action="store_true")
+    verify = sub.add_parser("verify", help="re-read every file and its sha256; non-zero exit on any problem")
+    verify.add_argument("session", nargs="?")
+    export = sub.add_parser("export", help="a session's files and a JSON manifest into a folder or .zip")
+    export.add_argument("session")
+    export.add_argument("-o", "--output", required=True, help="a folder, or FILE.zip")
+    create = sub.add_parser("create", help="start a session")
+    create.add_argument("--participant", required=True, help="pseudonym, e.g. P07")
+    create.add_argument("--protocol", required=True)
+    create.add_argument("--condition", action="append", metavar="KEY=VALUE")
+    create.add_argument("--device", action="append", default=[], help="device used (repeatable)")
+    create.add_argument("--notes", default="")
+    add = sub.add_parser("add", help="add a recording to a session (copied into the archive)")
+    add.add_argument("session")
+    add.add_argument("file")
+    add.add_argument("--name", help="trial name (default: the file's stem)")
+    add.add_argument("--status", default="complete", choices=STATUSES)
+    add.add_argument("--move", action="store_true", help="move instead of copy")
+
+
+def run_sessions(args: argparse.Namespace) -> int:
+    with Archive(args.root) as archive:
+        command = args.sessions_cmd
+        if command == "list":
+            found = archive.sessions(args.participant, args.protocol, parse_conditions(args.condition))
+            if args.json:
+                print(json.dumps([s.to_json() | {"trials": len(archive.trials(s.id))} for s in found]))
+            else:
+                for s in found:
+                    trials = archive.trials(s.id)
+                    print(f"{s.id}  participant={s.participant} protocol={s.protocol} trials={len(trials)} "
+                          f"conditions={json.dumps(s.conditions)}")
+            return 0
+        if command == "show":
+            session, trials = archive.session(args.session), archive.trials(args.session)
+            if args.json:
+                print(json.dumps(session.to_json() | {"trials": [t.to_json() for t in trials]}))
+                return 0
+            print(f"{session.id}: participant {session.participant}, protocol {session.protocol}, {session.date}, "
+                  f"devices {', '.join(session.devices) or '–'}, conditions {json.dumps(session.conditions)}")
+            for t in trials:
+                duration = "–" if t.duration_s is None else f"{t.duration_s:.1f} s"
+                scored = "scored" if t.scores else "not scored"
+                print(f"  {t.name}  {t.status}  {duration}  {', '.join(t.devices)}  {scored}  sha256 {t.sha256[:12]}…")
+            return 0
+        if command == "verify":
+            problems = archive.verify(args.session)
+            for problem in problems:
+                print(problem.line())
+            checked = len(archive.trials(args.session))
+            print(f"{checked} trial(s) checked, {len(problems)} problem(s)")
+            return 1 if problems else 0
+        if command == "export":
+            print(f"wrote {archive.export(args.session, args.output)}")
+            return 0
+        if command == "create":
+            session = archive.create_session(args.participant, args.protocol, parse_conditions(args.condition),
+                                             args.device, args.notes)
+            print(session.id)
+            return 0
+        if command == "add":
+            trial = archive.add_trial(args.session, args.file, args.name, args.status, args.move)
+            print(f"{trial.id} → {archive.trial_path(trial)}")
+            return 0
+    raise RigError(f"rig sessions {command}: unknown command")
