@@ -12,7 +12,7 @@ Each step is one small function, applied in this order by
    because breathing sweeps only part of the circle).
 6. :func:`unwrapped_phase` → :func:`phase_to_displacement` – 4π·d/λ back to metres.
 7. :func:`bandpass` – 0.1–0.7 Hz (6–42 bpm).
-8. :func:`spectral_rate_bpm` (whole signal and :func:`sliding_rates`) and :func:`breath_count_rate_bpm`.
+8. rates with :mod:`pipeline.respiration` (whole signal and :func:`sliding_rates`), the same estimators as the LiDAR's.
 
 Displacement is positive toward the radar.
 """
@@ -26,6 +26,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy import signal
+
+from pipeline import respiration
 
 from rig.errors import RigError
 
@@ -57,9 +59,9 @@ class UwbRespiration:
     displacement_m: np.ndarray
     """Band-passed chest displacement toward the radar."""
     rate_bpm: float
-    """Spectral-peak rate over the whole signal."""
+    """The rig's rate over the whole signal (breath counting, spectral peak where it cannot count)."""
     breath_count_bpm: float
-    """Second estimate: peaks counted over their time span."""
+    """Breath counting alone (NaN when there are too few breaths)."""
     rate_series_times_s: np.ndarray
     """Centres of the sliding windows."""
     rate_series_bpm: np.ndarray
@@ -145,47 +147,20 @@ def phase_to_displacement(phase_rad: np.ndarray, carrier_hz: float) -> np.ndarra
 
 
 def bandpass(x: np.ndarray, frame_rate_hz: float, band_hz: tuple[float, float], order: int = 2) -> np.ndarray:
-    """Zero-phase Butterworth band-pass."""
-    sos = signal.butter(order, band_hz, btype="bandpass", fs=frame_rate_hz, output="sos")
-    return signal.sosfiltfilt(sos, x)
-
-
-def spectral_rate_bpm(x: np.ndarray, frame_rate_hz: float, band_hz: tuple[float, float]) -> float:
-    """Peak of the Hann-windowed, zero-padded spectrum in the band, refined by a parabola (bpm)."""
-    n_fft = max(1 << int(np.ceil(np.log2(x.size * 8))), 1 << 14)
-    magnitude = np.abs(np.fft.rfft((x - x.mean()) * np.hanning(x.size), n=n_fft))
-    freqs = np.fft.rfftfreq(n_fft, d=1.0 / frame_rate_hz)
-    in_band = np.flatnonzero((freqs >= band_hz[0]) & (freqs <= band_hz[1]))
-    peak = int(in_band[np.argmax(magnitude[in_band])])
-    offset = 0.0
-    if 0 < peak < magnitude.size - 1:
-        left, mid, right = np.log(magnitude[peak - 1 : peak + 2] + 1e-300)
-        denominator = left - 2 * mid + right
-        offset = 0.5 * (left - right) / denominator if denominator < 0 else 0.0
-    return float((freqs[peak] + offset * (freqs[1] - freqs[0])) * 60.0)
+    """The pipeline's breathing band-pass (:func:`pipeline.respiration.bandpass`), so both sensors match."""
+    return respiration.bandpass(x, frame_rate_hz, band_hz)
 
 
 def sliding_rates(
     x: np.ndarray, times_s: np.ndarray, frame_rate_hz: float, config: UwbConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Spectral rate in windows of ``window_s`` every ``step_s``: (window centres, bpm)."""
-    width = int(round(config.window_s * frame_rate_hz))
-    step = max(1, int(round(config.step_s * frame_rate_hz)))
-    if x.size < width:
+    """Rates in windows of ``window_s`` every ``step_s``: (window centres, bpm), as the LiDAR side computes them."""
+    rate_config = respiration.RateConfig(band_hz=config.band_hz, window_s=config.window_s, hop_s=config.step_s,
+                                         fs_hz=frame_rate_hz)
+    if x.size < int(config.window_s * frame_rate_hz):
         return np.zeros(0), np.zeros(0)
-    starts = range(0, x.size - width + 1, step)
-    centres = np.array([times_s[s + width // 2] for s in starts])
-    rates = np.array([spectral_rate_bpm(x[s : s + width], frame_rate_hz, config.band_hz) for s in starts])
-    return centres, rates
-
-
-def breath_count_rate_bpm(x: np.ndarray, frame_rate_hz: float, band_hz: tuple[float, float]) -> float:
-    """Count inhalation peaks: (peaks − 1) / (last − first peak time), NaN if fewer than 3."""
-    min_period_s = 1.0 / band_hz[1]
-    peaks, _ = signal.find_peaks(x, distance=max(1, int(min_period_s * frame_rate_hz * 0.7)), prominence=0.3 * np.std(x))
-    if peaks.size < 3:
-        return float("nan")
-    return float((peaks.size - 1) / ((peaks[-1] - peaks[0]) / frame_rate_hz) * 60.0)
+    series = respiration.rate_series(times_s, x, frame_rate_hz, rate_config)
+    return np.array([c for c, _ in series]), np.array([r for _, r in series])
 
 
 def displacement_at_bin(baseband: np.ndarray, index: int, carrier_hz: float) -> np.ndarray:
@@ -219,8 +194,8 @@ def respiration_from_baseband(
             UwbRespiration(
                 times_s=times_s,
                 displacement_m=filtered,
-                rate_bpm=spectral_rate_bpm(filtered, rate_hz, config.band_hz),
-                breath_count_bpm=breath_count_rate_bpm(filtered, rate_hz, config.band_hz),
+                rate_bpm=respiration.best_rate_bpm(filtered, rate_hz, config.band_hz),
+                breath_count_bpm=respiration.counting_rate_bpm(filtered, rate_hz, config.band_hz),
                 rate_series_times_s=centres,
                 rate_series_bpm=rates,
                 selected_bin=index,

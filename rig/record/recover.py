@@ -1,0 +1,316 @@
+"""``rig recover`` (a killed writer's file → a valid MCAP) and ``rig inspect`` (what a recording holds).
+
+A writer killed mid-trial leaves every chunk it flushed, but no summary
+section, no data-end record and no closing magic. The records before the cut
+are intact, so a streaming read (``mcap.stream_reader.StreamReader``, the
+reader behind ``NonSeekingReader``) yields every complete chunk; recovery copies
+them, byte for byte per message, into a fresh file whose summary makes it
+seekable again. The cut-off record (a chunk half-written at the kill) is
+dropped and reported.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from rig.errors import RigError
+from rig.recording import PROFILE, _open
+
+CLOCK_PREFIX = "/clock/"
+
+
+@dataclass
+class TopicScan:
+    count: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+    times: list[int] = field(default_factory=list)
+
+    def add(self, log_time: int, keep_times: bool) -> None:
+        self.count += 1
+        self.first_ns = log_time if self.first_ns is None else min(self.first_ns, log_time)
+        self.last_ns = log_time if self.last_ns is None else max(self.last_ns, log_time)
+        if keep_times:
+            self.times.append(log_time)
+
+
+@dataclass
+class ScanResult:
+    """Everything complete in a file, read front to back."""
+
+    path: Path
+    complete: bool
+    """True when the file ended with its footer (a properly closed writer)."""
+    cut_reason: str = ""
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    topics: dict[str, TopicScan] = field(default_factory=dict)
+    metadata: list[Metadata] = field(default_factory=list)
+    attachments: list[Attachment] = field(default_factory=list)
+
+    @property
+    def span_ns(self) -> tuple[int, int] | None:
+        firsts = [t.first_ns for t in self.topics.values() if t.first_ns is not None]
+        lasts = [t.last_ns for t in self.topics.values() if t.last_ns is not None]
+        return (min(firsts), max(lasts)) if firsts else None
+
+
+_READ_ERRORS = (McapError, EOFError, struct.error, ValueError, OSError, RuntimeError, MemoryError)
+
+
+def scan(path: str | Path, sink: Writer | None = None, keep_times: bool = False,
+         channel_ids: dict[int, int] | None = None) -> ScanResult:
+    """Read every complete record; with ``sink``, copy them into that writer as they come."""
+    path = Path(path)
+    result = ScanResult(path=path, complete=False)
+    schema_ids: dict[int, int] = {}
+    channel_ids = {} if channel_ids is None else channel_ids
+    with _open(path) as stream:
+        reader = StreamReader(stream, record_size_limit=1 << 30)
+        try:
+            for record in reader.records:
+                _take(record, result, sink, schema_ids, channel_ids, keep_times)
+                if isinstance(record, Footer):
+                    result.complete = True
+        except _READ_ERRORS as exc:
+            result.cut_reason = f"{type(exc).__name__}: {exc}".strip().rstrip(":")
+    return result
+
+
+def _take(record: Any, result: ScanResult, sink: Writer | None, schema_ids: dict[int, int],
+          channel_ids: dict[int, int], keep_times: bool) -> None:
+    if isinstance(record, Schema):
+        if record.id not in result.schemas:
+            result.schemas[record.id] = record
+            if sink is not None:
+                schema_ids[record.id] = sink.register_schema(record.name, record.encoding, record.data)
+    elif isinstance(record, Channel):
+        if record.id not in result.channels:
+            result.channels[record.id] = record
+            result.topics.setdefault(record.topic, TopicScan())
+            if sink is not None:
+                channel_ids[record.id] = sink.register_channel(record.topic, record.message_encoding,
+                                                               schema_ids.get(record.schema_id, 0), record.metadata)
+    elif isinstance(record, Message):
+        channel = result.channels.get(record.channel_id)
+        if channel is None:
+            raise McapError(f"message on unknown channel {record.channel_id}")
+        result.topics[channel.topic].add(record.log_time, keep_times)
+        if sink is not None:
+            sink.add_message(channel_ids[record.channel_id], record.log_time, record.data, record.publish_time,
+                             record.sequence)
+    elif isinstance(record, Metadata):
+        result.metadata.append(record)
+        if sink is not None:
+            sink.add_metadata(record.name, record.metadata)
+    elif isinstance(record, Attachment):
+        result.attachments.append(record)
+        if sink is not None:
+            sink.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
+
+
+def default_output(path: Path) -> Path:
+    return path.with_name(path.stem + ".recovered.mcap")
+
+
+def recover(path: str | Path, output: str | Path | None = None) -> ScanResult:
+    """Copy every complete record of ``path`` into a valid, indexed MCAP at ``output``."""
+    path = Path(path)
+    out = Path(output) if output is not None else default_output(path)
+    if out.resolve() == path.resolve():
+        raise RigError(f"{out}: the output must differ from the input")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stream = open(out, "wb")
+    except OSError as exc:
+        raise RigError(f"{out}: cannot write: {exc.strerror or exc}") from None
+    with stream:
+        writer = Writer(stream, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library="lidar-rig recover")
+        result = scan(path, sink=writer)
+        writer.add_metadata("recovery", {"source": str(path), "source_complete": json.dumps(result.complete),
+                                         "cut": result.cut_reason})
+        writer.finish()
+    return result
+
+
+def _fmt_span(span: tuple[int, int] | None) -> str:
+    if span is None:
+        return "no messages"
+    return f"{(span[1] - span[0]) / 1e9:.3f} s ({_iso(span[0])} → {_iso(span[1])})"
+
+
+def _iso(ns: int) -> str:
+    import datetime
+
+    return datetime.datetime.fromtimestamp(ns / 1e9, datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def cli_recover(args: Any) -> int:
+    path = Path(args.file)
+    out = Path(args.output) if args.output else default_output(path)
+    result = recover(path, out)
+    state = "was complete (closed properly)" if result.complete else f"was cut off ({result.cut_reason or 'no footer'})"
+    print(f"{path}: {state}; wrote {out}")
+    print(f"kept {sum(t.count for t in result.topics.values())} messages over {_fmt_span(result.span_ns)}")
+    for topic, t in sorted(result.topics.items()):
+        print(f"  {topic:<28} {t.count:>8}")
+    return 0
+
+
+# -- inspect --------------------------------------------------------------------------------------
+@dataclass
+class TopicReport:
+    topic: str
+    schema: str
+    encoding: str
+    count: int
+    rate_hz: float
+    gaps: int
+    """Intervals longer than 3× the median interval."""
+    max_gap_s: float
+    dropped: int
+
+
+def _topic_report(topic: str, channel: Channel, schema: Schema | None, scan_: TopicScan,
+                  dropped: int) -> TopicReport:
+    times = np.sort(np.asarray(scan_.times, dtype=np.int64))
+    rate, gaps, max_gap = math.nan, 0, 0.0
+    if len(times) >= 2:
+        dt = np.diff(times) / 1e9
+        span = (times[-1] - times[0]) / 1e9
+        rate = (len(times) - 1) / span if span > 0 else math.nan
+        median = float(np.median(dt))
+        gaps = int(np.sum(dt > 3 * median)) if median > 0 else 0
+        max_gap = float(dt.max())
+    return TopicReport(topic, schema.name if schema else "", channel.message_encoding, scan_.count, rate, gaps,
+                       max_gap, dropped)
+
+
+def _final_counters(metadata: list[Metadata]) -> dict[str, Any]:
+    for m in reversed(metadata):
+        if m.name == "recorder":
+            return {k: _loads(v) for k, v in m.metadata.items()}
+    return {}
+
+
+def _loads(value: str) -> Any:
+    try:
+        return json.loads(value)
+    except (json.JSONDecodeError, TypeError):
+        return value
+
+
+def sync_quality(path: Path) -> dict[str, dict[str, Any]]:
+    """Refit each device clock from its /clock/<device> samples (what ``resync`` would do)."""
+    from rig.clock import resync
+
+    out: dict[str, dict[str, Any]] = {}
+    for device, record in read_sync_records(path).items():
+        sync = resync(record)
+        segments = sync.segments
+        last = segments[-1] if segments else None
+        out[device] = {"samples": len(record.samples), "segments": len(segments), "rejected": sync.rejected,
+                       "drift_ppm": last.drift_ppm if last else math.nan,
+                       "scale_ms": last.scale_s * 1e3 if last else math.nan}
+    return out
+
+
+def read_sync_records(path: str | Path) -> dict[str, Any]:
+    """Each device's ``SyncRecord`` (config from the channel metadata, raw samples from the messages)."""
+    from mcap.reader import make_reader
+
+    from rig.clock import SyncRecord
+
+    path = Path(path)
+    configs: dict[str, Any] = {}
+    samples: dict[str, list[Any]] = defaultdict(list)
+    with _open(path) as stream:
+        try:
+            for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=False):
+                if not channel.topic.startswith(CLOCK_PREFIX):
+                    continue
+                device = channel.topic[len(CLOCK_PREFIX):]
+                if device not in configs:
+                    configs[device] = _loads(channel.metadata.get("config", "null"))
+                samples[device].append(json.loads(message.data))
+        except McapError as exc:
+            raise RigError(f"{path}: corrupt MCAP while reading clock samples ({exc}); try `rig recover`") from None
+    return {d: SyncRecord.from_dict({"config": configs[d], "samples": samples[d]}, where=f"{path}:/clock/{d}")
+            for d in configs}
+
+
+def inspect(path: str | Path) -> dict[str, Any]:
+    """A summary like ``mcap info`` plus rates, gaps, drops, clock-sync quality and the metadata."""
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    with _open(path) as stream:
+        try:
+            summary = make_reader(stream).get_summary()
+        except McapError as exc:
+            raise RigError(f"{path}: corrupt MCAP ({exc}); run `rig recover {path}`") from None
+    if summary is None:
+        raise RigError(f"{path}: no summary (the writer was killed?); run `rig recover {path}`")
+    result = scan(path, keep_times=True)
+    counters = _final_counters(result.metadata)
+    dropped = counters.get("dropped", {}) if isinstance(counters.get("dropped"), dict) else {}
+    topics = [_topic_report(ch.topic, ch, result.schemas.get(ch.schema_id), result.topics[ch.topic],
+                            int(dropped.get(ch.topic, 0))) for ch in sorted(result.channels.values(), key=lambda c: c.topic)]
+    return {
+        "path": str(path), "bytes": path.stat().st_size, "span": result.span_ns,
+        "messages": sum(t.count for t in topics), "topics": topics,
+        "dropped": dropped, "late": counters.get("late", {}),
+        "sync": sync_quality(path),
+        "metadata": {m.name: {k: _loads(v) for k, v in m.metadata.items()} for m in result.metadata},
+        "attachments": [(a.name, a.media_type, len(a.data)) for a in result.attachments],
+        "chunks": summary.statistics.chunk_count if summary.statistics else 0,
+    }
+
+
+def cli_inspect(args: Any) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    report = inspect(args.file)
+    if getattr(args, "json", False):
+        out = dict(report)
+        out["topics"] = [vars(t) for t in report["topics"]]
+        print(json.dumps(out, default=str))
+        return 0
+    console = Console()
+    if not console.is_terminal:  # piped: never truncate topic names
+        console = Console(width=200)
+    console.print(f"[bold]{report['path']}[/bold]  {report['bytes'] / 1e6:.1f} MB, {report['chunks']} chunks, "
+                  f"{report['messages']} messages, {_fmt_span(report['span'])}")
+    table = Table("topic", "schema", "messages", "rate Hz", "gaps", "max gap s", "dropped")
+    for t in report["topics"]:
+        table.add_row(t.topic, t.schema or t.encoding, str(t.count), f"{t.rate_hz:.2f}", str(t.gaps),
+                      f"{t.max_gap_s:.3f}", str(t.dropped))
+    console.print(table)
+    if report["sync"]:
+        sync = Table("clock", "samples", "segments", "rejected", "drift ppm", "fit scale ms")
+        for device, q in report["sync"].items():
+            sync.add_row(device, str(q["samples"]), str(q["segments"]), str(q["rejected"]),
+                         f"{q['drift_ppm']:+.1f}", f"{q['scale_ms']:.3f}")
+        console.print(sync)
+    for name, values in report["metadata"].items():
+        if name == "recorder":
+            continue
+        console.print(f"[bold]metadata {name}[/bold]: " + ", ".join(f"{k}={json.dumps(v, default=str)}"
+                                                                     for k, v in values.items()), soft_wrap=True)
+    for name, media_type, size in report["attachments"]:
+        console.print(f"attachment {name} ({media_type}, {size} bytes)")
+    return 0
