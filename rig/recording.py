@@ -165,8 +165,10 @@ class RecordingWriter:
                   log_time_ns if publish_time_ns is None else publish_time_ns)
 
     def write_json(self, topic: str, payload: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None,
-                   schema: dict[str, Any] | None = None) -> None:
-        channel = self._json_channel(topic, schema or {"type": "object", "title": topic.strip("/").replace("/", ".")})
+                   schema: dict[str, Any] | None = None, metadata: dict[str, str] | None = None) -> None:
+        """A JSON message; ``schema`` and channel ``metadata`` take effect on the topic's first message."""
+        channel = self._json_channel(topic, schema or {"type": "object", "title": topic.strip("/").replace("/", ".")},
+                                     metadata)
         self._add(topic, channel, json.dumps(payload, separators=(",", ":")).encode(), log_time_ns,
                   log_time_ns if publish_time_ns is None else publish_time_ns)
 
@@ -220,6 +222,12 @@ class RecordingWriter:
     def add_attachment(self, name: str, media_type: str, data: bytes) -> None:
         now = time.time_ns()
         self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=media_type, data=data)
+
+    def flush(self) -> None:
+        """Finish the open chunk and push it to the file, so a killed process loses nothing before this point."""
+        self._writer.flush()
+        if hasattr(self._stream, "flush"):
+            self._stream.flush()
 
     def close(self) -> None:
         if not self._closed:

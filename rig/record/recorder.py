@@ -353,7 +353,7 @@ class Recorder:
         """Finish the open chunk and push it to the disk: the crash-safety point."""
         assert self._writer is not None
         with self._write_lock:
-            self._writer._writer.flush()
+            self._writer.flush()
             if self.config.fsync:
                 os.fsync(self._stream_file.fileno())
 

@@ -86,8 +86,8 @@ class ClockedStream:
         topic, schema, meta = self.topic, _CLOCK_SCHEMA, self._config_json
 
         def write(w: recording.RecordingWriter) -> None:
-            w._json_channel(topic, schema, {"config": _json(meta["config"])})
-            w.write_json(topic, payload, stamp, int(round(device_s * 1e9)), schema=schema)
+            w.write_json(topic, payload, stamp, int(round(device_s * 1e9)), schema=schema,
+                         metadata={"config": _json(meta["config"])})
 
         self.stream.put(topic, stamp, write)
 
