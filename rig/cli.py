@@ -232,6 +232,37 @@ def _add_recover(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_resync(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("resync", help="re-map device timestamps of a recording with clocks refitted over the whole trial")
+    p.add_argument("file", help="a recording made by `rig record` (it carries /clock/<device> samples)")
+    p.add_argument("-o", "--output", default=None, help="where to write (default: FILE.resynced.mcap)")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.record.resync import cli_resync
+
+        return cli_resync(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("report", help="a session's figures and tables (the paper's Fig. 6–8, 10–12, Table I) as PNGs and one HTML page")
+    p.add_argument("session", help="a session id in the archive")
+    p.add_argument("--root", default=None, help="archive root (default: $RIG_RECORDINGS or ./recordings)")
+    p.add_argument("-o", "--output", default=None, help="report folder (default: <session folder>/report)")
+    p.add_argument("--truth-masks", action="store_true", help="use the simulator's masks instead of segmentation")
+    p.add_argument("--window", type=float, default=None, help="rate window, s (default 20, as rig score)")
+    p.add_argument("--hop", type=float, default=None, help="rate window hop, s (default 2, as rig score)")
+    p.add_argument("--refresh", action="store_true", help="recompute the cached series instead of reusing them")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.report import run_report
+
+        return run_report(args)
+
+    p.set_defaults(func=run)
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_models,
     _add_simulate,
@@ -245,6 +276,8 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_record,
     _add_inspect,
     _add_recover,
+    _add_resync,
+    _add_report,
 ]
 
 

@@ -222,3 +222,20 @@ def test_recover_of_a_closed_file_keeps_everything_and_of_garbage_is_one_line(tm
     with pytest.raises(RigError, match="bad magic at byte 0"):
         recover(bad, tmp_path / "out.mcap")
     os.unlink(path)
+
+
+def test_resync_refits_the_clocks_and_only_moves_device_stamped_log_times(session, tmp_path: Path) -> None:
+    from rig.record.resync import resync_file
+
+    path = session[0]
+    result = resync_file(path, tmp_path / "resynced.mcap")
+    before = {t: [m.message.log_time for m in _messages(path, t)] for t in ("/uwb/baseband", "/robot/telemetry", "/rig/events")}
+    after = {t: [m.message.log_time for m in _messages(result.output, t)] for t in before}
+    assert result.moved.get("/uwb/baseband", 0) > 0 and result.moved.get("/robot/telemetry", 0) > 0
+    # a refit over the whole trial stays close to the online mapping (tens of ms would mean a broken fit)
+    for device in ("x4m05", "robot_base"):
+        assert result.shift_ms[device]["median"] < 5.0
+    assert len(after["/uwb/baseband"]) == len(before["/uwb/baseband"])
+    assert after["/rig/events"] == before["/rig/events"]  # host-stamped messages keep their time
+    with pytest.raises(RigError, match="output must differ"):
+        resync_file(path, path)
