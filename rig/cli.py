@@ -263,6 +263,30 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    from protocols import PROTOCOLS  # light: dataclasses and scripts only
+
+    p = sub.add_parser("run", help="run a trial protocol (plan, limit checks, prompts, record, score, catalog)")
+    p.add_argument("protocol", choices=list(PROTOCOLS), help="; ".join(f"{k}: {v.description}" for k, v in PROTOCOLS.items()))
+    p.add_argument("--participant", action="append", required=True,
+                   help="pseudonym, e.g. P07 (repeat for protocols that seat two)")
+    p.add_argument("--sim", action="store_true", help="the simulated rig, its scene set from each trial's conditions")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a protocol parameter, e.g. --set trial_s=20 --set speeds_cm_s=0,20")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and every limit it checks; move nothing")
+    p.add_argument("--yes", action="store_true", help="answer operator prompts automatically")
+    p.add_argument("--resume", metavar="SESSION", help="continue an interrupted session; finished trials are skipped")
+    p.add_argument("--root", default=None, help="archive root (default: $RIG_RECORDINGS or ./recordings)")
+    p.add_argument("--json", action="store_true", help="also print the session result as one JSON object")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.run import cli_run
+
+        return cli_run(args)
+
+    p.set_defaults(func=run)
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_models,
     _add_simulate,
@@ -278,6 +302,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_recover,
     _add_resync,
     _add_report,
+    _add_run,
 ]
 
 

@@ -1,0 +1,275 @@
+"""Trial protocols and ``rig run``: plans and limit checks, overrides, pseudonyms, and the speed
+protocol end to end on the simulated rig (L515 software device, X4M05 emulator on a pty, robot
+base over bleak/bumble): recorded, catalogued, scored; aborted mid-trial with a stopped base and
+a readable file; resumed without redoing the finished trial.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from drivers.robot_base.protocol import BaseState
+from protocols import PROTOCOLS
+from protocols.api import Limits, PlanningRig, apply_overrides, make_plan, parse_overrides
+from rig import cli, recording
+from rig.archive import Archive
+from rig.errors import RigError
+from rig.run import LiveTrial, RunHooks, run_protocol
+
+FAST = {"trial_s": "21", "countdown_s": "2", "speeds_cm_s": "0,10"}
+"""Two speeds, 23 s trials: the shortest that still give the score its 20 s of LiDAR/UWB overlap."""
+
+
+def plan_of(name: str, overrides: dict[str, str] | None = None, participants: tuple[str, ...] = ("P07", "P08")):
+    spec = PROTOCOLS[name]
+    params = apply_overrides(spec.params_type(), overrides or {}, name)
+    return make_plan(name, spec.run, params, participants[: spec.participants], Limits.of_robot_base(params.min_clearance_m))
+
+
+# -- plans, parameters, participants (no devices) -----------------------------------------------
+def test_default_plans_are_the_papers_trials() -> None:
+    speed = plan_of("speed")
+    assert [t.conditions.speed_m_s for t in speed.trials] == [0.0, 0.05, 0.10, 0.15, 0.20]
+    assert {t.conditions.distance_m for t in speed.trials} == {2.0}
+    assert all(t.duration_s == 63 for t in speed.trials)  # 1 min + 3 s countdown
+    assert all(m.span_m == 0.5 for t in speed.trials for m in t.motions)
+    assert not speed.trials[0].motions  # 0 cm/s: the base stays still
+    distance = plan_of("distance")
+    assert [t.conditions.distance_m for t in distance.trials] == [1, 2, 3, 4, 5]
+    assert {t.conditions.speed_m_s for t in distance.trials} == {0.20}
+    (multi,) = plan_of("multi_person").trials
+    assert [(p.pseudonym, p.distance_m, p.yaw_deg) for p in multi.conditions.people] == [("P07", 2.5, 90.0), ("P08", 2.5, 0.0)]
+    (overall,) = plan_of("overall").trials
+    assert overall.duration_s == 303 and overall.conditions.speed_m_s == 0.20
+    seg = plan_of("segmentation")
+    assert [t.conditions.distance_m for t in seg.trials] == [1, 2, 3, 4] and all(t.conditions.color for t in seg.trials)
+    assert not any(t.conditions.color for t in speed.trials + distance.trials)
+    for plan in (speed, distance, seg):
+        assert plan.ok, plan.failures()
+
+
+def test_each_limit_check_fails_when_it_should() -> None:
+    too_fast = plan_of("speed", {"speeds_cm_s": "10,40"})
+    assert [c.what for c in too_fast.failures()] == ["speed_40: speed ≤ base limit"]
+    too_close = plan_of("speed", {"distance_m": "0.85", "speeds_cm_s": "20"})
+    (failure,) = too_close.failures()
+    assert failure.what == "speed_20: clearance to P07" and "closest 0.78 m" in failure.detail
+    too_far = plan_of("distance", {"span_m": "0.95"})
+    assert {c.what.split(": ")[1] for c in too_far.failures()} == {"travel within limits"}
+    too_short = plan_of("overall", {"trial_s": "10"})
+    assert [c.what for c in too_short.failures()] == ["overall: long enough to score"]
+
+
+def test_overrides_are_typed_and_bad_ones_are_one_line_errors() -> None:
+    params = apply_overrides(PROTOCOLS["speed"].params_type(), parse_overrides(["trial_s=20", "speeds_cm_s=0, 20"]), "speed")
+    assert params.trial_s == 20.0 and params.speeds_cm_s == (0.0, 20.0)
+    cases = {"trial_s=abc": "--set trial_s=abc: expected a number",
+             "countdown_s=1.5": "--set countdown_s=1.5: expected an integer",
+             "speeds_cm_s=,": "--set speeds_cm_s=,: expected comma-separated numbers",
+             "trail_s=3": "--set trail_s: protocol speed has no parameter 'trail_s'",
+             "trial_s=-3": "--set trial_s: -3.0 must not be negative"}
+    for pair, message in cases.items():
+        with pytest.raises(RigError, match="^" + message.replace("(", r"\(")) as err:
+            apply_overrides(PROTOCOLS["speed"].params_type(), parse_overrides([pair]), "speed")
+        assert "\n" not in str(err.value)
+    with pytest.raises(RigError, match="expected key=value"):
+        parse_overrides(["trial_s"])
+
+
+def test_the_planner_refuses_a_protocol_that_reuses_a_trial_name() -> None:
+    rig = PlanningRig(["P07"])
+    with rig.trial("a", distance_m=2.0):
+        pass
+    with pytest.raises(RigError, match="trial 'a' twice"):
+        with rig.trial("a", distance_m=2.0):
+            pass
+
+
+@pytest.mark.parametrize("who", ["Jane Doe", "jane.doe@example.org", "Jane_Doe", "anna"])
+def test_a_name_or_email_as_participant_is_rejected_before_anything(tmp_path: Path, who: str) -> None:
+    with pytest.raises(RigError, match="participant"):
+        run_protocol("speed", who, sim=True, overrides=FAST, root=tmp_path)
+    assert not list(tmp_path.iterdir())  # no catalog, no session folder
+
+
+def test_multi_person_needs_two_distinct_pseudonyms(tmp_path: Path) -> None:
+    with pytest.raises(RigError, match="seats 2 participant"):
+        run_protocol("multi_person", "P07", dry_run=True, root=tmp_path)
+    with pytest.raises(RigError, match="same pseudonym twice"):
+        run_protocol("multi_person", ["P07", "P07"], dry_run=True, root=tmp_path)
+
+
+def test_a_failing_limit_moves_nothing_and_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["run", "speed", "--participant", "P07", "--sim", "--yes", "--root", str(tmp_path),
+            "--set", "speeds_cm_s=0,40", "--set", "trial_s=21"]
+    assert cli.main(argv) == 2
+    out, err = capsys.readouterr()
+    assert err.strip().splitlines() == ["rig: error: plan check failed, nothing moved: speed_40: speed ≤ base limit: "
+                                        "0.400 m/s vs max 0.30 m/s"]
+    assert "FAIL" in out and "limit checks" in out  # the plan and its checks were printed first
+    assert not list(tmp_path.rglob("*.mcap"))
+    assert Archive(tmp_path).sessions() == []  # no session was even created
+
+
+def test_dry_run_prints_plan_duration_and_limits(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["run", "speed", "--participant", "P07", "--dry-run", "--root", str(tmp_path), "--set", "speeds_cm_s=0,20"]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "2 trial(s), 126 s of recording; nothing moved" in out
+    for check in ("speed ≤ base limit", "travel within limits", "clearance to P07", "long enough to score"):
+        assert f"speed_20: {check}" in out
+    assert not tmp_path.exists() or not list(tmp_path.iterdir())
+
+
+def test_without_sim_and_without_lab_devices_is_one_line(tmp_path: Path) -> None:
+    with pytest.raises(RigError, match="no lab devices found") as err:
+        run_protocol("speed", "P07", sim=False, overrides=FAST, root=tmp_path, quiet=True)
+    assert "\n" not in str(err.value)
+
+
+# -- end to end on the simulated rig ------------------------------------------------------------
+class AbortDuring:
+    """Hooks that raise KeyboardInterrupt (as Ctrl-C does) ``after_s`` into the wait of trial ``name``."""
+
+    def __init__(self, name: str, after_s: float) -> None:
+        self.name, self.after_s = name, after_s
+        self.trial: LiveTrial | None = None
+
+    def on_tick(self, trial: LiveTrial, waited_s: float) -> None:
+        if trial.conditions.name == self.name and waited_s >= self.after_s:
+            self.trial = trial
+            raise KeyboardInterrupt
+
+
+@pytest.fixture(scope="module")
+def interrupted(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, AbortDuring]:
+    """The speed protocol at 0 and 10 cm/s, Ctrl-C 4 s into the second trial."""
+    root = tmp_path_factory.mktemp("archive")
+    abort = AbortDuring("speed_10", after_s=4.0)
+    with pytest.raises(KeyboardInterrupt):
+        run_protocol("speed", "P07", sim=True, overrides=FAST, root=root, hooks=RunHooks(on_tick=abort.on_tick))
+    (session,) = Archive(root).sessions()
+    return root, session.id, abort
+
+
+def _events(path: Path) -> list[str]:
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, decoder_factories=recording.decoders())
+        return [m.message for _s, _c, _m, m in reader.iter_decoded_messages(topics=["/rig/events"])]
+
+
+def _assert_scored_sensibly(scores: dict) -> None:
+    (pair,) = scores["pairs"]
+    assert scores["overlap_s"] >= 20.0
+    assert 6.0 < pair["uwb_rate_bpm"] < 30.0
+    assert pair["rate_error_bpm"] < 2.0, pair
+    assert abs(pair["lidar_rate_bpm"] - pair["uwb_rate_bpm"]) < 2.0, pair
+
+
+def test_finished_trial_is_recorded_catalogued_and_scored(interrupted) -> None:
+    root, session_id, _ = interrupted
+    archive = Archive(root)
+    session = archive.session(session_id)
+    assert session.protocol == "speed" and session.participant == "P07"
+    assert session.conditions["params"]["speeds_cm_s"] == [0.0, 10.0]
+    trial = archive.trial(f"{session_id}/speed_0")
+    assert trial.status == "complete" and trial.conditions["speed_m_s"] == 0.0 and trial.conditions["distance_m"] == 2.0
+    path = archive.trial_path(trial)
+    info = recording.read_info(path)
+    assert info.metadata["outcome"]["status"] == "complete"
+    assert info.topics["/lidar/depth"] > 100 and info.topics["/uwb/baseband"] > 300 and info.topics["/robot/telemetry"] > 100
+    assert path.with_name("speed_0.score.json").exists()
+    _assert_scored_sensibly(trial.scores)
+    assert archive.verify(session_id) == []
+
+
+def test_ctrl_c_mid_trial_stops_the_base_and_keeps_a_readable_aborted_file(interrupted) -> None:
+    root, session_id, abort = interrupted
+    archive = Archive(root)
+    trial = archive.trial(f"{session_id}/speed_10")
+    assert trial.status == "aborted" and trial.scores is None
+    path = archive.trial_path(trial)
+    info = recording.read_info(path)  # a properly closed MCAP: summary, metadata
+    assert info.metadata["outcome"]["status"] == "aborted" and info.metadata["outcome"]["reason"] == "Ctrl-C"
+    assert info.metadata["recorder"]["stop_reason"] == "aborted: Ctrl-C"
+    assert info.topics["/lidar/depth"] > 20
+    assert "trial aborted: Ctrl-C" in _events(path)
+    # The base had been moving (10 cm/s) and is at rest: the simulator's own physics and state …
+    assert abort.trial is not None and abort.trial.recording is not None
+    firmware = abort.trial.recording.robot_sim.firmware
+    assert firmware.physics.at_rest and firmware.state == BaseState.IDLE
+    # … and what the recording says: a STOP command, then telemetry at rest.
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, decoder_factories=recording.decoders())
+        commands = [m for _s, _c, _m, m in reader.iter_decoded_messages(topics=["/robot/command"])]
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, decoder_factories=recording.decoders())
+        telemetry = [m for _s, _c, _m, m in reader.iter_decoded_messages(topics=["/robot/telemetry"])]
+    assert any(c["command"] == "move_by" for c in commands) and commands[-1]["command"] == "stop"
+    assert max(abs(t["velocity_m_s"]) for t in telemetry) > 0.05
+    assert telemetry[-1]["velocity_m_s"] == 0.0 and telemetry[-1]["state"] == "IDLE"
+
+
+def test_resume_skips_the_finished_trial_and_retries_the_aborted_one(interrupted) -> None:
+    root, session_id, _ = interrupted
+    archive = Archive(root)
+    before = archive.trial(f"{session_id}/speed_0")
+    with pytest.raises(RigError, match="keeps its parameters"):
+        run_protocol("speed", "P07", sim=True, overrides={"trial_s": "30"}, root=root, resume=session_id, quiet=True)
+    result = run_protocol("speed", "P07", sim=True, overrides={}, root=root, resume=session_id)
+    assert result.session_id == session_id
+    assert [(t.name, t.status) for t in result.trials] == [("speed_0", "skipped"), ("speed_10", "complete")]
+    trials = {t.name: t for t in archive.trials(session_id)}
+    assert set(trials) == {"speed_0", "speed_10", "speed_10-2"}
+    assert trials["speed_0"].sha256 == before.sha256 and trials["speed_0"].added_at == before.added_at
+    assert trials["speed_10"].status == "aborted" and trials["speed_10-2"].status == "complete"
+    assert result.trials[1].path == archive.trial_path(trials["speed_10-2"])
+    _assert_scored_sensibly(trials["speed_10-2"].scores)
+    assert trials["speed_10-2"].conditions["speed_m_s"] == 0.10
+
+
+@pytest.mark.slow
+def test_sigint_to_rig_run_aborts_the_trial_and_exits_130(tmp_path: Path) -> None:
+    argv = [sys.executable, "-m", "rig.cli", "run", "speed", "--participant", "P07", "--sim", "--yes",
+            "--root", str(tmp_path), "--set", "speeds_cm_s=10", "--set", "trial_s=60"]
+    proc = subprocess.Popen(argv, cwd=Path(__file__).parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.rglob("speed_10.mcap")) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    time.sleep(8.0)  # devices streaming, base moving
+    proc.send_signal(signal.SIGINT)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    (trial,) = Archive(tmp_path).trials()
+    assert trial.status == "aborted"
+    assert recording.read_info(Archive(tmp_path).trial_path(trial)).metadata["outcome"]["reason"] == "Ctrl-C"
+
+
+@pytest.mark.slow
+def test_segmentation_protocol_stores_table_one_scores(tmp_path: Path) -> None:
+    from protocols.segmentation import segmentation_eval_available
+
+    missing = segmentation_eval_available()
+    if missing:
+        pytest.skip(missing)
+    result = run_protocol("segmentation", "P07", sim=True, root=tmp_path, quiet=True,
+                          overrides={"distances_m": "2", "trial_s": "21", "countdown_s": "2", "eval_frames": "3"})
+    (trial,) = result.trials
+    assert trial.status == "complete", trial.error
+    assert "segmentation" in trial.scores, trial.scores
+    seg = trial.scores["segmentation"]
+    assert seg["distance_m"] == 2.0 and seg["frames"] == 3
+    for variant in ("raw", "clahe"):
+        assert 0.0 <= seg[variant]["details_lost_pct"] <= 100.0
+        assert seg[variant]["environment_pct"] >= 0.0
+        assert isinstance(seg[variant]["rel_err_below_5pct"], bool)
+    assert recording.read_info(trial.path).topics["/lidar/color"] > 50
