@@ -125,9 +125,11 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="a whole simulated trial: record, analyse, score, report")
-    p.add_argument("--output-dir", default="recordings/demo", help="where the demo's recordings and report go")
-    p.add_argument("--duration", type=float, default=40.0, help="seconds per trial")
+    p = sub.add_parser("demo", help="the speed protocol on the simulated rig: record, analyse, score, report")
+    p.add_argument("--output-dir", default="recordings/demo", help="the demo's archive (recordings, catalog, report)")
+    p.add_argument("--trial-s", type=float, default=22.0, help="seconds per trial (≥ 22 to be scored)")
+    p.add_argument("--speeds", type=float, nargs="+", default=[0, 5, 10, 15, 20], help="base speeds, cm/s")
+    p.add_argument("--participant", default="P01", help="the simulated participant's pseudonym")
 
     def run(args: argparse.Namespace) -> int:
         from rig.demo import run_demo

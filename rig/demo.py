@@ -1,8 +1,10 @@
-"""`rig demo` (what `make demo` runs): a whole simulated trial, end to end.
+"""`rig demo` (what `make demo` runs): the paper's speed protocol on the simulated rig, end to end.
 
-Until the protocols land, the demo records a moving-base trial from the
-simulated scene, analyses it with the full pipeline, and prints LiDAR rates
-against the simulator's truth, next to the paper's baselines.
+One simulated participant; the base drives back and forth over 50 cm at each
+of the paper's speeds (0–20 cm/s) through the real BLE driver, the L515 and the
+X4M05 simulators record, every trial is scored LiDAR-vs-UWB and catalogued,
+and the session report (figures and tables) is written. Trials are shortened
+to the shortest that can still be scored, so the whole demo takes a few minutes.
 """
 
 from __future__ import annotations
@@ -10,32 +12,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.analyze import PipelineConfig, analyze_frames
-from rig import recording
-from rig.analyze_cli import print_summary, write_outputs
-from rig.progress import progress_bar
-from rig.simulate import SimulatedTrial, simulate_to_mcap
+from rig.report import build_report
+from rig.run import run_protocol
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    out = Path(args.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    trial = SimulatedTrial(speed_m_s=0.2, distance_m=2.0, duration_s=args.duration, rate_hz=15.0, people=1, seed=7)
-    path = out / "demo_speed20_dist2.mcap"
-    print(f"1/3 recording a simulated trial: base at {trial.speed_m_s * 100:.0f} cm/s over {trial.span_m * 100:.0f} cm, "
-          f"person at {trial.distance_m:.1f} m, {trial.duration_s:.0f} s → {path}")
-    simulate_to_mcap(trial, path)
-    print("2/3 analysing: CLAHE depth → person segmentation → SOR → ICP and MICP → eq. 4 → rate")
-    n = recording.read_info(path).topics[recording.TOPIC_DEPTH]
-    with progress_bar("analysing", n) as advance:
-        result = analyze_frames(recording.iter_depth_frames(path, with_truth=False), PipelineConfig(), progress=advance)
-    outputs = out / "demo_speed20_dist2.pipeline.mcap"
-    write_outputs(result, outputs)
-    print("3/3 results (MICP is the paper's method; ICP-only and direct RoI are its baselines)")
-    truth = recording.read_info(path).metadata["trial"]["truth_mean_rate_bpm"]
-    print_summary(path, result, truth)
-    if result.targets:
-        err = abs(result.targets[0].micp.rate_bpm - truth[0]) / truth[0] * 100
-        print(f"MICP relative rate error: {err:.2f} % (paper: < 5 % at 20 cm/s)")
-    print(f"recording: {path}\npipeline outputs for Foxglove: {outputs}")
-    return 0
+    root = Path(args.output_dir)
+    speeds = ",".join(str(int(s)) for s in args.speeds)
+    print(f"lidar-rig demo: the speed protocol ({speeds} cm/s, {args.trial_s:g} s each) on the simulated rig; "
+          f"archive {root}")
+    session = run_protocol("speed", args.participant, sim=True, root=root, assume_yes=True,
+                           overrides={"trial_s": args.trial_s, "speeds_cm_s": speeds})
+    report = build_report(session.session_id, root=root)
+    print(f"session {session.session_id}: "
+          f"{sum(t.status == 'complete' for t in session.trials)} of {len(session.trials)} trials complete")
+    print(f"report: {report}")
+    return 0 if all(t.status == "complete" for t in session.trials) else 1

@@ -353,8 +353,11 @@ class L515:
         assert self._pipeline is not None
         timeout_ms = max(int(self.config.first_frame_timeout_s * 1000), 1)
         while not self._stop.is_set():
+            pipeline = self._pipeline
+            if pipeline is None:  # stopped from another thread (or after a loss) between two waits
+                return
             try:
-                ok, frames = self._pipeline.try_wait_for_frames(timeout_ms)
+                ok, frames = pipeline.try_wait_for_frames(timeout_ms)
             except RuntimeError as exc:  # librealsense raises when the device is gone mid-wait
                 self._finish(StreamState.LOST, f"librealsense: {exc}")
                 return
