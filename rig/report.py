@@ -151,39 +151,22 @@ def trial_conditions(session: Session, trial: Trial) -> dict[str, Any]:
 def compute_series(path: Path, config: ScoreConfig) -> TrialSeries:
     """Pipeline translations of every target and, where the file has UWB, each pair on its common grid.
 
-    The steps are :func:`rig.score.score_recording`'s (same functions, same order), keeping the
-    series that the score files drop. A file without usable UWB still gets its translations.
+    The matching is :func:`rig.score.match_respiration`, as for the scores; this keeps the series
+    that the score files drop. A file without usable UWB still gets its translations.
     """
-    from dataclasses import asdict
+    from rig import score
 
-    from pipeline.uwb import UwbConfig, respiration_from_baseband
-    from rig import recording, score
-
-    info = recording.read_info(path)
     lidar, first = score.analyze_lidar(path, config.pipeline)
     targets = [TargetSeries(t.id, np.asarray(t.t_s, float), t.icp_translation[:, 2].astype(float),
                             t.micp_translation[:, 2].astype(float), np.asarray(t.micp.t_s, float),
                             np.asarray(t.micp.signal_m, float)) for t in lidar.targets]
-    if not info.topics.get(score.TOPIC_UWB):
-        return TrialSeries(targets, [], "no UWB frames")
-    if not lidar.targets:
-        return TrialSeries(targets, [], "no person found in the depth frames")
-    uwb = score.read_uwb_stream(path)
     try:
-        start_ns, end_ns = score.check_overlap(path, score.depth_log_times_ns(path), uwb.log_time_ns,
-                                               config.min_overlap_s)
-    except RigError as exc:
+        matched = score.match_respiration(path, config, lidar=(lidar, first))
+    except RigError as exc:  # no UWB, no overlap, no person: the translations are still worth a plot
         return TrialSeries(targets, [], str(exc).removeprefix(f"{path}: "))
-    keep = (uwb.log_time_ns >= start_ns) & (uwb.log_time_ns <= end_ns)
-    uwb_t = (uwb.log_time_ns[keep] - first.stamp_ns) * 1e-9
-    uwb_config = UwbConfig(**{**asdict(config.uwb), "people": len(lidar.targets)})
-    radar = respiration_from_baseband(uwb_t, uwb.baseband[keep], uwb.range_m, uwb.carrier_hz, uwb_config)
-    positions = [score.lidar_target_position(t, first) for t in lidar.targets]
-    matched, _rule = score.associate_targets(positions, [r.selected_range_m for r in radar],
-                                             score._radar_position(info))
     pairs = []
-    for li, ui in matched:
-        estimate, reflector = lidar.targets[li].micp, radar[ui]
+    for li, ui in matched.pairs:
+        estimate, reflector = lidar.targets[li].micp, matched.radar[ui]
         grid = score.common_grid(estimate.t_s, reflector.times_s, config.grid_hz)
         metrics = score.compare_pair(estimate.t_s, estimate.signal_m, reflector.times_s, reflector.displacement_m,
                                      config)

@@ -376,26 +376,49 @@ def analyze_lidar(path: Path, config: PipelineConfig) -> tuple[AnalysisResult, D
     return result, frames.first
 
 
-def score_recording(path: str | Path, config: ScoreConfig = ScoreConfig()) -> ScoreReport:
-    """Score one recording's LiDAR respiration against its UWB reference (see the module docstring)."""
+@dataclass
+class MatchedRespiration:
+    """Both sensors' respiration of one recording on the LiDAR's time axis, and who is paired with whom."""
+
+    lidar: AnalysisResult
+    first: DepthFrame
+    radar: list[UwbRespiration]
+    pairs: list[tuple[int, int]]
+    """(LiDAR target index, UWB reflector index)."""
+    rule: str
+    overlap_s: float
+
+
+def match_respiration(path: str | Path, config: ScoreConfig = ScoreConfig(),
+                      lidar: tuple[AnalysisResult, DepthFrame] | None = None) -> MatchedRespiration:
+    """Steps 1–4 of scoring: read the UWB stream, check the overlap, run (or take) the LiDAR pipeline,
+    run the radar pipeline over the common span and associate targets. One-line RigError when a step
+    cannot be done (no UWB, no overlap, no person)."""
     path = Path(path)
     info = recording.read_info(path)
     uwb = read_uwb_stream(path)
     start_ns, end_ns = check_overlap(path, depth_log_times_ns(path), uwb.log_time_ns, config.min_overlap_s)
-    lidar, first = analyze_lidar(path, config.pipeline)
-    if not lidar.targets:
+    result, first = lidar if lidar is not None else analyze_lidar(path, config.pipeline)
+    if not result.targets:
         raise RigError(f"{path}: the pipeline found no person in the depth frames; nothing to score")
     keep = (uwb.log_time_ns >= start_ns) & (uwb.log_time_ns <= end_ns)
     uwb_t = (uwb.log_time_ns[keep] - first.stamp_ns) * 1e-9
-    uwb_config = UwbConfig(**{**asdict(config.uwb), "people": len(lidar.targets)})
+    uwb_config = UwbConfig(**{**asdict(config.uwb), "people": len(result.targets)})
     radar = respiration_from_baseband(uwb_t, uwb.baseband[keep], uwb.range_m, uwb.carrier_hz, uwb_config)
-    positions = [lidar_target_position(t, first) for t in lidar.targets]
+    positions = [lidar_target_position(t, first) for t in result.targets]
     pairs, rule = associate_targets(positions, [r.selected_range_m for r in radar], _radar_position(info))
+    return MatchedRespiration(result, first, radar, pairs, rule, (end_ns - start_ns) * 1e-9)
+
+
+def score_recording(path: str | Path, config: ScoreConfig = ScoreConfig()) -> ScoreReport:
+    """Score one recording's LiDAR respiration against its UWB reference (see the module docstring)."""
+    matched = match_respiration(path, config)
+    lidar, radar = matched.lidar, matched.radar
     warnings = list(lidar.warnings)
     if len(lidar.targets) != len(radar):
         warnings.append(f"{len(lidar.targets)} LiDAR targets but {len(radar)} UWB reflectors; unpaired ones are not scored")
-    scores = [_score_pair(lidar.targets[li], radar[ui], li, ui, config) for li, ui in pairs]
-    return ScoreReport(path=str(path), overlap_s=(end_ns - start_ns) * 1e-9, association=rule,
+    scores = [_score_pair(lidar.targets[li], radar[ui], li, ui, config) for li, ui in matched.pairs]
+    return ScoreReport(path=str(path), overlap_s=matched.overlap_s, association=matched.rule,
                        lidar_targets=len(lidar.targets), uwb_targets=len(radar), pairs=scores, warnings=warnings)
 
 
