@@ -183,6 +183,25 @@ class _StageTimer:
         return now
 
 
+def _box_iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
+    w = min(a[2], b[2]) - max(a[0], b[0]) + 1
+    h = min(a[3], b[3]) - max(a[1], b[1]) + 1
+    if w <= 0 or h <= 0:
+        return 0.0
+    area_a = (a[2] - a[0] + 1) * (a[3] - a[1] + 1)
+    area_b = (b[2] - b[0] + 1) * (b[3] - b[1] + 1)
+    return w * h / (area_a + area_b - w * h)
+
+
+def target_in_box(targets: list[TargetResult], bbox: tuple[int, int, int, int] | None,
+                  min_iou: float = 0.1) -> TargetResult | None:
+    """The target whose first-frame box overlaps ``bbox`` best (e.g. the simulator's true person); None if none does."""
+    if not targets or bbox is None:
+        return None
+    best = max(targets, key=lambda t: _box_iou(t.bbox_px, bbox))
+    return best if _box_iou(best.bbox_px, bbox) > min_iou else None
+
+
 def _relative_pose(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
 

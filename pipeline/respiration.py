@@ -87,6 +87,8 @@ def counting_rate_bpm(y: np.ndarray, fs_hz: float, band_hz: tuple[float, float] 
     if not np.isfinite(f0) or len(y) < 16:
         return float("nan")
     narrow = (max(0.6 * f0, band_hz[0] * 0.8), min(1.6 * f0, fs_hz / 2 * 0.9))
+    if narrow[0] >= narrow[1]:  # the peak sits too close to Nyquist at this sample rate to narrow around it
+        return float("nan")
     z = bandpass(y, fs_hz, narrow)
     up = np.nonzero((z[:-1] < 0) & (z[1:] >= 0))[0]
     if len(up) < 3:

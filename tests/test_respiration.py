@@ -53,3 +53,4 @@ def test_sliding_window_series_follows_a_rate_change():
     early = [r for c, r in series if c < 45]
     late = [r for c, r in series if c > 75]
     assert np.allclose(early, 12, atol=0.6) and np.allclose(late, 20, atol=0.6)
+

@@ -49,7 +49,7 @@ def run_case(case: Case) -> dict:
     """Simulate one trial, analyse it, and score every method against the truth."""
     from drivers.sim.scene import scene_for_trial
     from drivers.sim.sensors import SENSORS
-    from pipeline.analyze import PipelineConfig, analyze_frames
+    from pipeline.analyze import PipelineConfig, analyze_frames, target_in_box
     from rig.simulate import iter_simulated_frames
 
     scene = scene_for_trial(case.distance_m, case.speed_cm_s / 100.0, 1, case.rate_bpm, seed=case.seed)
@@ -57,7 +57,7 @@ def run_case(case: Case) -> dict:
     result = analyze_frames(frames, PipelineConfig(), parallel=False)
     truth = scene.people[0].breathing.mean_rate_bpm(0.0, math.floor(case.duration_s * case.fps) / case.fps)
     truth_bbox = scene.truth(0.0, scene.render(SENSORS[case.sensor], 0.0, ideal=True).instances)[0]["bbox_px"]
-    target = pick_target(result.targets, truth_bbox)
+    target = target_in_box(result.targets, truth_bbox)
     est = {
         "micp": target.micp.rate_bpm if target else None,
         "micp_eq4_abs": target.micp_abs.rate_bpm if target else None,
@@ -70,23 +70,6 @@ def run_case(case: Case) -> dict:
         "reseeds": target.reseeds if target else None, "targets": len(result.targets),
         "frames_without_person": result.frames_without_person,
     }
-
-
-def _iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
-    w = min(a[2], b[2]) - max(a[0], b[0]) + 1
-    h = min(a[3], b[3]) - max(a[1], b[1]) + 1
-    if w <= 0 or h <= 0:
-        return 0.0
-    area = lambda r: (r[2] - r[0] + 1) * (r[3] - r[1] + 1)  # noqa: E731
-    return w * h / (area(a) + area(b) - w * h)
-
-
-def pick_target(targets: list, truth_bbox: tuple[int, int, int, int] | None):
-    """The reported target that is the simulated person: best first-frame box overlap (None if none overlaps)."""
-    if not targets or truth_bbox is None:
-        return None
-    best = max(targets, key=lambda t: _iou(t.bbox_px, truth_bbox))
-    return best if _iou(best.bbox_px, truth_bbox) > 0.1 else None
 
 
 def make_cases(quick: bool, seeds: int, duration_s: float, fps: float) -> list[Case]:
