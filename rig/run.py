@@ -172,35 +172,10 @@ class SimTrialRecording(SimSession):
         self._start_streaming()
         self.recorder.event(f"trial {self.conditions.name} start ({self.protocol}, simulators)", name="rig")
 
-    def _start_robot(self) -> None:
-        from drivers.robot_base import RobotBase, RobotBaseConfig
-        from drivers.robot_base.bumble_backend import VirtualAir
-        from drivers.robot_base.simulator import RobotBaseSimulator
-        from rig.record.sources import RobotBaseSource
+    def robot_config(self) -> Any:
+        from drivers.robot_base import RobotBaseConfig
 
-        holder: dict[str, Any] = {}
-
-        async def make_base() -> Any:
-            air = VirtualAir()
-            sim = RobotBaseSimulator(air, motion=self.scene.motion, time_source=self.l515_sim.true_time)
-            await sim.start()
-            holder["sim"] = sim
-            base = RobotBase(RobotBaseConfig(travel_limits_m=self.travel_limits_m), backend=air.bleak_backend())
-            await base.connect()
-            return base
-
-        async def close_base(base: Any) -> None:
-            try:
-                await base.close()
-            finally:
-                if "sim" in holder:
-                    await holder["sim"].close()
-
-        self.robot = RobotBaseSource(self.recorder, make_base, close_base)
-        self._closers.append(("robot base", self.robot.stop))
-        self.robot.start()
-        self.robot_sim = holder.get("sim")
-        self.recorder.add_stats_source("robot_base", self.robot.stats)
+        return RobotBaseConfig(travel_limits_m=self.travel_limits_m)
 
     def _write_trial_metadata(self) -> None:
         from rig.simulate import scene_metadata

@@ -151,8 +151,14 @@ class SimSession:
         self._closers.append(("x4m05 reader", self.x4m05.stop))
         self.recorder.add_stats_source("x4m05", self.x4m05.stats)
 
+    def robot_config(self) -> Any:
+        """The robot driver's configuration (limits); a protocol trial narrows the travel limits."""
+        from drivers.robot_base import RobotBaseConfig
+
+        return RobotBaseConfig()
+
     def _start_robot(self) -> None:
-        from drivers.robot_base import RobotBase, RobotBaseConfig
+        from drivers.robot_base import RobotBase
         from drivers.robot_base.bumble_backend import VirtualAir
         from drivers.robot_base.simulator import RobotBaseSimulator
 
@@ -163,7 +169,7 @@ class SimSession:
             sim = RobotBaseSimulator(air, motion=self.scene.motion, time_source=self.l515_sim.true_time)
             await sim.start()
             holder["sim"] = sim
-            base = RobotBase(RobotBaseConfig(), backend=air.bleak_backend())
+            base = RobotBase(self.robot_config(), backend=air.bleak_backend())
             await base.connect()
             return base
 
