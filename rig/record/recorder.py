@@ -64,7 +64,7 @@ LOG_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "err
 class RecorderConfig:
     """How the recorder trades crash safety, memory and disk checks."""
 
-    flush_interval_s: float = 0.5
+    flush_interval_s: float = 0.25
     """Finish the open chunk this often: a killed writer loses at most this much (plus queue latency)."""
     fsync: bool = True
     """fsync after each flush, so a power cut loses no more than a kill does."""
