@@ -14,7 +14,7 @@ import argparse
 import json
 import math
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,6 +119,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="seconds per trial (default 60, quick 30)")
     parser.add_argument("--fps", type=float, default=10.0, help="frames per second analysed")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
+    parser.add_argument("--log", default=None,
+                        help="append each trial's result to this JSON-lines file as it finishes (kept if interrupted)")
     parser.add_argument("--json", action="store_true", help="print one JSON object to stdout")
 
 
@@ -129,17 +131,26 @@ def bench_accuracy(args: argparse.Namespace) -> int:
     duration = args.duration or (30.0 if args.quick else 60.0)
     cases = make_cases(args.quick, seeds, duration, args.fps)
     results: list[dict] = []
+    log = open(args.log, "a") if args.log else None
+
+    def done(r: dict) -> None:
+        results.append(r)
+        if log is not None:
+            log.write(json.dumps(r) + "\n")
+            log.flush()
+        advance()
+
     with progress_bar("bench accuracy", len(cases)) as advance:
         if args.jobs > 1:
             os.environ.setdefault("OMP_NUM_THREADS", "1")
             with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-                for r in pool.map(run_case, cases):
-                    results.append(r)
-                    advance()
+                for future in as_completed([pool.submit(run_case, c) for c in cases]):
+                    done(future.result())
         else:
             for c in cases:
-                results.append(run_case(c))
-                advance()
+                done(run_case(c))
+    if log is not None:
+        log.close()
     report = summarise(results)
     if args.json:
         print(json.dumps(report))
