@@ -209,10 +209,9 @@ def _relative_pose(a: np.ndarray, b: np.ndarray) -> float:
 class Analyzer:
     """Feed frames with :meth:`process`, then :meth:`result`. One instance per recording."""
 
-    def __init__(self, config: PipelineConfig = PipelineConfig(), segmenter: Any = None, load_model: bool = True) -> None:
-        """``load_model=False``: masks come from elsewhere (a segmentation process) via :meth:`process`."""
+    def __init__(self, config: PipelineConfig = PipelineConfig(), segmenter: Any = None) -> None:
         self.config = config
-        if segmenter is None and not config.truth_masks and load_model:
+        if segmenter is None and not config.truth_masks:
             from pipeline.segmentation_model import PersonSegmenter
 
             segmenter = PersonSegmenter(config.model)
@@ -385,65 +384,22 @@ class Analyzer:
         return AnalysisResult(self.frames, duration, results, self.frames_without_person, stage_ms, warnings)
 
 
-_worker: "Analyzer | None" = None
-
-
-def _start_worker(config: PipelineConfig) -> None:
-    """Pool initializer: each segmentation process loads the model once."""
-    global _worker
-    _worker = Analyzer(config)
-
-
-def _segment_in_worker(frame: DepthFrame) -> tuple[list[np.ndarray], dict[str, float]]:
-    assert _worker is not None
-    before = dict(_worker.timer.total)
-    parts = _worker.segment(frame)
-    return parts, {k: v - before.get(k, 0.0) for k, v in _worker.timer.total.items()}
-
-
-def _slim(frame: DepthFrame) -> DepthFrame:
-    """What segmentation needs of a frame, to keep inter-process copies small."""
-    return DepthFrame(index=frame.index, stamp_ns=frame.stamp_ns, depth_m=frame.depth_m, intrinsics=frame.intrinsics,
-                      instances=frame.instances)
-
-
 def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = PipelineConfig(), segmenter: Any = None,
-                   progress: Any = None, parallel: bool | str = True) -> AnalysisResult:
+                   progress: Any = None, parallel: bool = True) -> AnalysisResult:
     """Run the pipeline over ``frames``.
 
-    ``parallel``: ``False`` runs every stage in turn; ``"thread"`` (or ``True``)
-    segments frame k + 1 in a worker thread while frame k is registered;
-    ``"process"`` segments up to a few frames ahead in a separate process, so
-    the two halves of the pipeline do not share one interpreter lock — the
-    fastest on two cores for long recordings (it costs ~1 s to start).
+    With ``parallel``, segmentation of frame k + 1 runs in a worker thread while
+    frame k is registered (onnxruntime, OpenCV and the numba ICP loops release
+    the GIL): 55.6 vs 43.8 frames/s on 2 cores. A segmentation *process* was
+    measured too and was no faster (44.4 frames/s): the frames' copies between
+    processes cost what the second interpreter lock gains.
     """
-    analyzer = Analyzer(config, segmenter, load_model=parallel != "process")
+    analyzer = Analyzer(config, segmenter)
     tick = progress or (lambda: None)
     if not parallel:
         for frame in frames:
             analyzer.process(frame)
             tick()
-        return analyzer.result()
-    if parallel == "process":
-        import multiprocessing as mp
-        from collections import deque
-
-        def finish_oldest() -> None:
-            done, job = in_flight.popleft()
-            parts, timing = job.get()
-            for stage, seconds in timing.items():
-                analyzer.timer.total[stage] = analyzer.timer.total.get(stage, 0.0) + seconds
-            analyzer.process(done, parts)
-            tick()
-
-        with mp.get_context("forkserver").Pool(1, initializer=_start_worker, initargs=(config,)) as pool:
-            in_flight: deque = deque()
-            for frame in frames:
-                in_flight.append((frame, pool.apply_async(_segment_in_worker, (_slim(frame),))))
-                while len(in_flight) > 4 or (in_flight and in_flight[0][1].ready()):
-                    finish_oldest()
-            while in_flight:
-                finish_oldest()
         return analyzer.result()
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="segment") as threads:
         pending: tuple[DepthFrame, Future] | None = None
