@@ -26,6 +26,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -287,17 +288,14 @@ def _convert_dequantize(builder: _GraphBuilder, op: _Op) -> None:
     builder.tensors[op.outputs[0]].constant = source.constant.astype(np.float32)
 
 
-@_converts("CONV_2D")
-def _convert_conv_2d(builder: _GraphBuilder, op: _Op) -> None:
-    """TFLite weights are [O, kH, kW, I]; ONNX wants [O, I, kH, kW]."""
-    _check_float_activation(op, builder)
-    options = _options(op, tflite.Conv2DOptions)
-    weights = _require_constant(builder, op, 1, "weights").transpose(0, 3, 1, 2)
-    inputs = [builder.name(op.inputs[0]), builder.add_initializer("conv_w", weights)]
+def _emit_conv(builder: _GraphBuilder, op: _Op, options: Any, weights: np.ndarray, prefix: str, group: int = 1) -> None:
+    """One ONNX Conv (plus its fused activation) from ONNX-ordered weights and TFLite conv options."""
+    inputs = [builder.name(op.inputs[0]), builder.add_initializer(f"{prefix}_w", weights)]
     if len(op.inputs) > 2 and op.inputs[2] >= 0:
-        inputs.append(builder.add_initializer("conv_b", _require_constant(builder, op, 2, "bias")))
+        inputs.append(builder.add_initializer(f"{prefix}_b", _require_constant(builder, op, 2, "bias")))
     activation = options.FusedActivationFunction()
     output = _output_for_activation(builder, op, activation)
+    attributes: dict[str, Any] = {"group": group} if group != 1 else {}
     builder.add_node(
         "Conv",
         inputs,
@@ -306,8 +304,18 @@ def _convert_conv_2d(builder: _GraphBuilder, op: _Op) -> None:
         strides=[options.StrideH(), options.StrideW()],
         dilations=[options.DilationHFactor(), options.DilationWFactor()],
         auto_pad=_auto_pad(op, options.Padding()),
+        **attributes,
     )
     _finish_activation(builder, op, activation, output)
+
+
+@_converts("CONV_2D")
+def _convert_conv_2d(builder: _GraphBuilder, op: _Op) -> None:
+    """TFLite weights are [O, kH, kW, I]; ONNX wants [O, I, kH, kW]."""
+    _check_float_activation(op, builder)
+    options = _options(op, tflite.Conv2DOptions)
+    weights = _require_constant(builder, op, 1, "weights").transpose(0, 3, 1, 2)
+    _emit_conv(builder, op, options, weights, "conv")
 
 
 @_converts("DEPTHWISE_CONV_2D")
@@ -315,25 +323,9 @@ def _convert_depthwise_conv_2d(builder: _GraphBuilder, op: _Op) -> None:
     """TFLite weights are [1, kH, kW, C·M]; ONNX grouped conv wants [C·M, 1, kH, kW], group=C."""
     _check_float_activation(op, builder)
     options = _options(op, tflite.DepthwiseConv2DOptions)
-    raw_weights = _require_constant(builder, op, 1, "weights")
     in_channels = builder.tensors[op.inputs[0]].shape[3]
-    weights = raw_weights.transpose(3, 0, 1, 2)
-    inputs = [builder.name(op.inputs[0]), builder.add_initializer("dwconv_w", weights)]
-    if len(op.inputs) > 2 and op.inputs[2] >= 0:
-        inputs.append(builder.add_initializer("dwconv_b", _require_constant(builder, op, 2, "bias")))
-    activation = options.FusedActivationFunction()
-    output = _output_for_activation(builder, op, activation)
-    builder.add_node(
-        "Conv",
-        inputs,
-        [output],
-        kernel_shape=list(weights.shape[2:]),
-        strides=[options.StrideH(), options.StrideW()],
-        dilations=[options.DilationHFactor(), options.DilationWFactor()],
-        group=int(in_channels),
-        auto_pad=_auto_pad(op, options.Padding()),
-    )
-    _finish_activation(builder, op, activation, output)
+    weights = _require_constant(builder, op, 1, "weights").transpose(3, 0, 1, 2)
+    _emit_conv(builder, op, options, weights, "dwconv", group=int(in_channels))
 
 
 @_converts("CUSTOM:Convolution2DTransposeBias")
