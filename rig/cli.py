@@ -124,6 +124,17 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         b.set_defaults(func=runner)
 
 
+def _add_check(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("check", help="firmware conformance: run a device's PROTOCOL.md contract against it (pass/fail table)")
+    csub = p.add_subparsers(dest="check_name", required=True)
+    from rig.check import CHECKS
+
+    for name, (help_text, _module, add_arguments, runner) in CHECKS.items():
+        c = csub.add_parser(name, help=help_text)
+        add_arguments(c)
+        c.set_defaults(func=runner)
+
+
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the speed protocol on the simulated rig: record, analyse, score, report")
     p.add_argument("--output-dir", default="recordings/demo", help="the demo's archive (recordings, catalog, report)")
@@ -294,6 +305,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_simulate,
     _add_analyze,
     _add_bench,
+    _add_check,
     _add_demo,
     _add_import,
     _add_devices,

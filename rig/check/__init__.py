@@ -1,0 +1,40 @@
+"""``rig check …``: firmware conformance checks, one per device contract.
+
+Each check runs the whole contract of a device's ``PROTOCOL.md`` against a
+device (the real one, or its simulator) and prints a pass/fail table, or one
+JSON object with ``--json``. Exit codes: 0 every check passed, 1 a check
+failed, 2 the device could not be reached or the command line was wrong.
+
+Like :mod:`rig.bench`, this table is the one place that lists them; each check
+lives in its own module and declares its own options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from collections.abc import Callable
+
+# name: (help, module, name of its add-arguments function, name of its runner)
+_TABLE: dict[str, tuple[str, str, str, str]] = {
+}
+
+
+def _lazy(module: str, attr: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(module), attr)(args)
+
+    return run
+
+
+def _arguments(module: str, attr: str) -> Callable[[argparse.ArgumentParser], None]:
+    def add(parser: argparse.ArgumentParser) -> None:
+        getattr(importlib.import_module(module), attr)(parser)
+
+    return add
+
+
+CHECKS = {
+    name: (help_text, module, _arguments(module, add), _lazy(module, runner))
+    for name, (help_text, module, add, runner) in _TABLE.items()
+}
