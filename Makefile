@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 RIG    := $(VENV)/bin/rig
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup model demo test test-slow bench clean
+.PHONY: setup model demo test test-slow test-hardware bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,10 @@ test: model
 
 test-slow: model
 	$(PY) -m pytest -m "slow" -q
+
+# On the lab laptop with the devices attached (docs/lab-setup.md).
+test-hardware: model
+	RIG_HARDWARE=1 $(PY) -m pytest -m hardware -v
 
 bench: model
 	$(RIG) bench accuracy --quick

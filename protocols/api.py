@@ -248,26 +248,33 @@ def params_json(params: Any) -> dict[str, Any]:
 # -- the plan -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Limits:
-    """The envelope the plan is checked against before anything moves (the driver's own, by default)."""
+    """The envelope the plan is checked against before anything moves: the rig profile's, tightened by the protocol."""
 
     max_speed_m_s: float
-    """The robot driver's speed limit."""
-    firmware_travel_m: float
-    """|travel| the base firmware allows from power-on: every trial's driver envelope must fit in it."""
+    """The rig profile's speed limit (itself at most the driver's ceiling)."""
+    travel_limits_m: tuple[float, float]
+    """The rig profile's travel from the start position: every trial's driver envelope must fit in it."""
     guard_latency_s: float
     stop_decel_m_s2: float
     min_clearance_m: float
+    """The closest the base may come to anyone: the protocol's setting, never below the profile's."""
+    profile_clearance_m: float
+    """The rig profile's clearance, which the protocol's setting may only raise."""
     max_distance_m: float = 6.0
     min_trial_s: float = SCORE_MIN_TRIAL_S
+    requested_clearance_m: float | None = None
+    """What ``min_clearance_m`` the protocol asked for (checked against ``profile_clearance_m``)."""
 
     @classmethod
-    def of_robot_base(cls, min_clearance_m: float) -> "Limits":
-        from drivers.robot_base.driver import RobotBaseConfig
+    def of_profile(cls, profile: Any, min_clearance_m: float) -> "Limits":
+        """The limits of ``profile`` (a :class:`rig.profile.RigProfile`) with the protocol's clearance."""
+        from rig.connect import robot_base_config
 
-        base = RobotBaseConfig()
-        firmware_travel_m = 1.0  # drivers/robot_base/PROTOCOL.md: ±1.0 m of odometry from power-on
-        return cls(base.max_speed_m_s, firmware_travel_m, base.guard_latency_s, base.base_stop_decel_m_s2,
-                   min_clearance_m)
+        base = robot_base_config(profile)
+        floor = profile.robot_base.min_clearance_m
+        return cls(base.max_speed_m_s, tuple(profile.robot_base.travel_limits_m), base.guard_latency_s,
+                   base.base_stop_decel_m_s2, max(min_clearance_m, floor), floor,
+                   requested_clearance_m=min_clearance_m)
 
     def envelope_m(self, profile: "BackAndForthProfile") -> tuple[float, float]:
         return profile.envelope_m(self.guard_latency_s, self.stop_decel_m_s2)
@@ -357,6 +364,12 @@ class PlanningRig:
 def check_plan(trials: Sequence[PlannedTrial], limits: Limits) -> list[Check]:
     """Every limit the plan must respect, each with what was found (all are listed, passing or not)."""
     checks: list[Check] = []
+    if limits.requested_clearance_m is not None:
+        checks.append(Check("clearance setting within the rig profile",
+                            limits.requested_clearance_m >= limits.profile_clearance_m - 1e-12,
+                            f"min_clearance_m {limits.requested_clearance_m:.2f} m vs the rig profile's "
+                            f"{limits.profile_clearance_m:.2f} m (protocol parameters may only tighten it)"))
+    back, forward = limits.travel_limits_m
     for t in trials:
         c, name = t.conditions, t.conditions.name
         for profile in t.motions or [BackAndForthProfile(0.0, 0.0)]:
@@ -366,9 +379,9 @@ def check_plan(trials: Sequence[PlannedTrial], limits: Limits) -> list[Check]:
             near, far = profile.travel_range_m()
             lo, hi = limits.envelope_m(profile)
             checks.append(Check(f"{name}: travel within limits",
-                                max(abs(lo), abs(hi)) <= limits.firmware_travel_m and profile.span_m >= 0,
+                                back - 1e-12 <= lo and hi <= forward + 1e-12 and profile.span_m >= 0,
                                 f"travel {near:+.2f}…{far:+.2f} m, driver limits {lo:+.2f}…{hi:+.2f} m "
-                                f"within firmware ±{limits.firmware_travel_m:.1f} m"))
+                                f"within the rig's {back:+.2f}…{forward:+.2f} m"))
             for person in c.people:
                 closest = person.distance_m - max(hi, 0.0)
                 checks.append(Check(f"{name}: clearance to {person.pseudonym}", closest >= limits.min_clearance_m,

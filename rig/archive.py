@@ -32,7 +32,8 @@ if TYPE_CHECKING:
 # rig.recording (mcap, protobuf, numpy) is imported where files are read, so that building
 # the CLI parser (which declares `rig sessions` from here) stays fast.
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: trials carry the reason a trial ended early (``reason``)."""
 CATALOG_NAME = "catalog.sqlite"
 MANIFEST_NAME = "manifest.json"
 STATUSES = ("complete", "aborted", "recovered")
@@ -62,7 +63,8 @@ CREATE TABLE IF NOT EXISTS trials (
     conditions TEXT NOT NULL DEFAULT '{}',
     status TEXT NOT NULL CHECK (status IN ('complete', 'aborted', 'recovered')),
     scores TEXT,
-    added_at TEXT NOT NULL
+    added_at TEXT NOT NULL,
+    reason TEXT NOT NULL DEFAULT ''
 );
 CREATE INDEX IF NOT EXISTS trials_by_session ON trials(session_id);
 """
@@ -166,6 +168,8 @@ class Trial:
     status: str
     scores: dict[str, Any] | None
     added_at: str
+    reason: str = ""
+    """Why the trial ended early (Ctrl-C, a lost device, …); empty for a complete one."""
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -238,6 +242,9 @@ class Archive:
             row = self.db.execute("SELECT max(version) AS v FROM schema_version").fetchone()
             if row["v"] is None:
                 self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
+            elif row["v"] == 1:  # version 1 had no reason column
+                self.db.execute("ALTER TABLE trials ADD COLUMN reason TEXT NOT NULL DEFAULT ''")
+                self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
             elif row["v"] > SCHEMA_VERSION:
                 raise RigError(f"{self.catalog_path}: catalog schema version {row['v']} is newer than this rig's "
                                f"({SCHEMA_VERSION}); update lidar-rig")
@@ -298,10 +305,11 @@ class Archive:
         return self.root / session.date / session.id
 
     def add_trial(self, session_id: str, path: str | Path, name: str | None = None, status: str = "complete",
-                  move: bool = False) -> Trial:
+                  move: bool = False, reason: str | None = None) -> Trial:
         """Register a recording under a session, copying (or moving) it to ``<session dir>/<name>.mcap``.
 
-        Reads its metadata, devices and duration (a file that cannot be read is refused) and its sha256.
+        Reads its metadata, devices and duration (a file that cannot be read is refused) and its sha256;
+        ``reason`` (default: the file's ``outcome`` metadata) says why a trial ended early.
         """
         from rig import recording
 
@@ -325,10 +333,10 @@ class Archive:
         with self.db:
             self.db.execute(
                 "INSERT INTO trials(id, session_id, name, path, sha256, size_bytes, duration_s, devices, conditions, "
-                "status, scores, added_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, NULL, ?)",
+                "status, scores, added_at, reason) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, NULL, ?, ?)",
                 (f"{session.id}/{name}", session.id, name, relative, sha256_of(target), target.stat().st_size,
                  recording_duration_s(target), json.dumps(devices_of(info)), json.dumps(trial_conditions), status,
-                 _now()))
+                 _now(), reason if reason is not None else str(info.metadata.get("outcome", {}).get("reason", ""))))
         return self.trial(f"{session.id}/{name}")
 
     def trial(self, trial_id: str) -> Trial:
@@ -341,7 +349,7 @@ class Archive:
     def _trial(row: sqlite3.Row) -> Trial:
         return Trial(row["id"], row["session_id"], row["name"], row["path"], row["sha256"], row["size_bytes"],
                      row["duration_s"], json.loads(row["devices"]), json.loads(row["conditions"]), row["status"],
-                     json.loads(row["scores"]) if row["scores"] else None, row["added_at"])
+                     json.loads(row["scores"]) if row["scores"] else None, row["added_at"], row["reason"])
 
     def trials(self, session: str | None = None, status: str | None = None) -> list[Trial]:
         rows = self.db.execute(
@@ -491,7 +499,8 @@ def run_sessions(args: argparse.Namespace) -> int:
             for t in trials:
                 duration = "–" if t.duration_s is None else f"{t.duration_s:.1f} s"
                 scored = "scored" if t.scores else "not scored"
-                print(f"  {t.name}  {t.status}  {duration}  {', '.join(t.devices)}  {scored}  sha256 {t.sha256[:12]}…")
+                why = f" ({t.reason})" if t.reason else ""
+                print(f"  {t.name}  {t.status}{why}  {duration}  {', '.join(t.devices)}  {scored}  sha256 {t.sha256[:12]}…")
             return 0
         if command == "verify":
             problems = archive.verify(args.session)

@@ -17,6 +17,13 @@ from rig.errors import RigError
 Handler = Callable[[argparse.Namespace], int | None]
 
 
+def add_rig_option(p: argparse.ArgumentParser) -> None:
+    """``--rig FILE``: the rig profile (else $RIG_PROFILE, ./rig.toml, the user config; ``builtin:sim``)."""
+    p.add_argument("--rig", default=None, metavar="FILE",
+                   help="rig profile (TOML; default: $RIG_PROFILE, ./rig.toml, ~/.config/lidar-rig/rig.toml; "
+                        "builtin:sim is the simulated rig's)")
+
+
 def _add_models(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("models", help="build, locate or verify the person-segmentation model")
     msub = p.add_subparsers(dest="models_cmd", required=True)
@@ -158,6 +165,10 @@ def _add_devices(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=5.0, help="each probe's timeout, s (default 5)")
     p.add_argument("--scan-timeout", type=float, default=None,
                    help="BLE scan duration, s (default 3; 1 with --sim, whose base advertises every 20 ms)")
+    p.add_argument("--write-profile", metavar="FILE", default=None,
+                   help="write a commented rig profile naming the devices found (and a fresh pairing key)")
+    p.add_argument("--force", action="store_true", help="with --write-profile: replace an existing file")
+    add_rig_option(p)
 
     def run(args: argparse.Namespace) -> int:
         from rig.devices import cli_devices
@@ -200,19 +211,22 @@ def _add_score(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_record(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("record", help="record a trial: every device stream into one crash-safe MCAP")
+    p = sub.add_parser("record", help="record a trial: every device stream into one crash-safe MCAP (lab or --sim)")
     p.add_argument("--sim", action="store_true", help="the three simulators on one scene (L515, X4M05, robot base)")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
-    p.add_argument("-o", "--output", default=None, help="the .mcap to write (default: recordings/sim-<time>.mcap)")
-    p.add_argument("--distance", type=float, default=2.0, help="simulated person's distance, m")
+    p.add_argument("-o", "--output", default=None,
+                   help="the .mcap to write (default: recordings/lab-<time>.mcap, or sim-<time>.mcap with --sim)")
+    p.add_argument("--distance", type=float, default=2.0,
+                   help="the participant's distance to their back, m (simulated with --sim; the clearance check uses it)")
     p.add_argument("--speed", type=float, default=0.0, help="drive the base back and forth at this speed, m/s (0: still)")
     p.add_argument("--span", type=float, default=0.3, help="travel of the back-and-forth motion, m")
     p.add_argument("--color", action="store_true", help="also record the L515 colour camera on /lidar/color")
     p.add_argument("--participant", default="S01", help="participant pseudonym for the trial metadata")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1, help="scene seed (simulation only)")
+    add_rig_option(p)
 
     def run(args: argparse.Namespace) -> int:
-        from rig.record.session import cli_record
+        from rig.record.free_running import cli_record
 
         return cli_record(args)
 
@@ -284,6 +298,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--participant", action="append", required=True,
                    help="pseudonym, e.g. P07 (repeat for protocols that seat two)")
     p.add_argument("--sim", action="store_true", help="the simulated rig, its scene set from each trial's conditions")
+    add_rig_option(p)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a protocol parameter, e.g. --set trial_s=20 --set speeds_cm_s=0,20")
     p.add_argument("--dry-run", action="store_true", help="print the plan and every limit it checks; move nothing")

@@ -1,12 +1,13 @@
 """``rig devices``: list and probe the rig's devices, in the lab or in simulation.
 
-Every probing function takes a *where to look* object instead of reaching for
-the system itself: a librealsense context for L515s, a list of serial-port
-records for X4M05 boards, a bleak backend for robot bases. The lab passes the
-system's (``rs.context()``, ``serial.tools.list_ports.comports()``, the
-platform's bleak backend); ``--sim`` passes the simulators' (the software
-device's context, the emulator's pty, the bumble backend). So the code that
-probes the simulated rig is, line for line, the code that probes the lab's.
+Every probing function takes a *where to look* object (:class:`~rig.device_set.SearchPlaces`)
+instead of reaching for the system itself: a librealsense context for L515s, a list of
+serial-port records for X4M05 boards, a bleak backend for robot bases. The command
+chooses a device set and nothing else: the lab's gives the system's interfaces,
+``--sim`` the simulators' (the software device's context, the emulator's pty, the
+bumble backend). So the code that probes the simulated rig is, line for line, the
+code that probes the lab's. ``--write-profile FILE`` writes a commented rig profile
+naming what was found.
 
 Each probe goes through the device's real driver and is bounded by a timeout;
 a device that does not answer is reported as such, never waited on forever.
@@ -21,27 +22,24 @@ import enum
 import json
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import pyrealsense2 as rs
 from serial.tools.list_ports_common import ListPortInfo
 
+from rig.connect import why_no_bluetooth
+from rig.device_set import DeviceSet, SearchPlaces
 from rig.errors import RigError
 
 if TYPE_CHECKING:  # the BLE stack is imported only when a scan runs
     from bleak.backends.device import BLEDevice
     from bleak.backends.scanner import AdvertisementData
 
-    from drivers.l515.simulator import L515Simulator
-    from drivers.robot_base.bumble_backend import VirtualAir
     from drivers.robot_base.driver import BleakBackendClasses, RobotBase
-    from drivers.robot_base.simulator import RobotBaseSimulator
-    from drivers.sim.motion import CommandedBase
-    from drivers.sim.scene import Scene
-    from drivers.x4m05.emulator import X4M05Emulator
 
 T = TypeVar("T")
 
@@ -83,17 +81,6 @@ class DeviceProbe:
         out = asdict(self)
         out["status"] = self.status.value
         return out
-
-
-@dataclass(frozen=True)
-class SearchPlaces:
-    """Where to look: the lab's system interfaces or the simulators' stand-ins for them."""
-
-    realsense: rs.context
-    serial_ports: Sequence[ListPortInfo]
-    ble_backend: BleakBackendClasses | None
-    """None = the platform's Bluetooth (BlueZ on Linux)."""
-    simulated: bool = False
 
 
 @dataclass(frozen=True)
@@ -272,7 +259,8 @@ def probe_x4m05(port: ListPortInfo, timeout_s: float) -> DeviceProbe:
     from drivers.x4m05.driver import X4M05, X4M05Config
 
     probe = DeviceProbe("X4M05 on ESP32-S3", KIND_RADAR, port.device, "", ProbeStatus.ERROR, "", None,
-                        {"usb_id": f"{port.vid:04X}:{port.pid:04X}", "description": port.description})
+                        {"usb_id": f"{port.vid:04X}:{port.pid:04X}", "usb_serial": port.serial_number,
+                         "description": port.description})
     radar = X4M05(X4M05Config(port=port.device, command_timeout_s=timeout_s))
     try:
         radar.open()
@@ -334,18 +322,8 @@ async def scan_robot_bases(backend: BleakBackendClasses | None,
         seen = await BleakScanner.discover(timeout=timeout_s, return_adv=True,
                                            backend=backend.scanner if backend is not None else None)
     except (BleakError, OSError) as exc:
-        raise NoBluetooth(f"no Bluetooth adapter ({_why_no_bluetooth(exc)})") from None
+        raise NoBluetooth(f"no Bluetooth adapter ({why_no_bluetooth(exc)})") from None
     return [(device, adv) for device, adv in seen.values() if _is_robot_base(adv)]
-
-
-def _why_no_bluetooth(exc: BaseException) -> str:
-    """One line for the operator: bleak's BlueZ backend fails differently per missing layer."""
-    if isinstance(exc, (FileNotFoundError, ConnectionRefusedError)):
-        return "the D-Bus system bus is not reachable, so BlueZ cannot be asked"
-    if isinstance(exc, PermissionError):
-        return "not allowed to talk to BlueZ on the D-Bus system bus"
-    text = str(exc).strip() or type(exc).__name__
-    return f"{type(exc).__name__}: {text}".splitlines()[0]
 
 
 async def probe_robot_base(backend: BleakBackendClasses | None, address: str, name: str | None,
@@ -433,78 +411,10 @@ async def probe_all(places: SearchPlaces, settings: ProbeSettings) -> DevicesRep
     return DevicesReport(places.simulated, devices, notes, time.perf_counter() - t0)
 
 
-def lab_places() -> SearchPlaces:
-    """The machine's own interfaces: all USB RealSense devices, all serial ports, the platform's BLE."""
-    import serial.tools.list_ports
-
-    return SearchPlaces(rs.context(), list(serial.tools.list_ports.comports()), None, simulated=False)
-
-
-# -- the simulated rig -------------------------------------------------------------------------
-def emulated_port_info(path: str) -> ListPortInfo:
-    """The record ``list_ports`` would give for the emulator's pty if it were the ESP32-S3 on USB."""
-    from drivers.x4m05.driver import ESP32S3_USB_PID, ESP32S3_USB_VID
-
-    info = ListPortInfo(path, skip_link_detection=True)
-    info.vid, info.pid = ESP32S3_USB_VID, ESP32S3_USB_PID
-    info.manufacturer, info.product = "Espressif (emulated)", "X4M05 emulator"
-    info.description = "X4M05 emulator on a pty"
-    info.hwid = f"USB VID:PID={ESP32S3_USB_VID:04X}:{ESP32S3_USB_PID:04X} (pty)"
-    return info
-
-
-@dataclass
-class SimulatedRig:
-    """The three simulators on one scene and one clock (the L515 simulator's scene time).
-
-    The robot-base simulator writes the base's true position into the scene's
-    ``CommandedBase``, which is the pose the L515 simulator renders from and
-    the X4 emulator's scene: what the robot driver makes the base do is what
-    the cameras see.
-    """
-
-    scene: Scene
-    motion: CommandedBase
-    l515: L515Simulator
-    x4m05: X4M05Emulator
-    air: VirtualAir
-    robot_base: RobotBaseSimulator
-
-    @classmethod
-    @contextlib.asynccontextmanager
-    async def running(cls, distance_m: float = 2.0, seed: int = 0, l515_serial: str = "f0000001") -> AsyncIterator["SimulatedRig"]:
-        """Start everything (L515 first: its start fixes scene time 0), yield, stop everything."""
-        from drivers.l515.simulator import L515SimConfig, L515Simulator
-        from drivers.robot_base.bumble_backend import VirtualAir
-        from drivers.robot_base.simulator import RobotBaseSimulator
-        from drivers.sim.motion import CommandedBase
-        from drivers.sim.people import PersonConfig
-        from drivers.sim.scene import Scene, SceneConfig
-        from drivers.x4m05.emulator import X4M05Emulator
-
-        motion = CommandedBase()
-        scene = Scene(SceneConfig(people=[PersonConfig(distance_m=distance_m)], motion=motion, seed=seed))
-        l515 = L515Simulator(scene, L515SimConfig(serial=l515_serial), context=rs.context()).start()
-        with contextlib.ExitStack() as stack:
-            stack.callback(l515.close)
-            x4m05 = X4M05Emulator(scene, true_time=l515.true_time).start()
-            stack.callback(x4m05.close)
-            air = VirtualAir()
-            robot_base = RobotBaseSimulator(air, motion=motion, time_source=l515.true_time)
-            await robot_base.start()
-            try:
-                yield cls(scene, motion, l515, x4m05, air, robot_base)
-            finally:
-                await robot_base.close()
-
-    def places(self) -> SearchPlaces:
-        return SearchPlaces(self.l515.context, [emulated_port_info(self.x4m05.port)], self.air.bleak_backend(),
-                            simulated=True)
-
-
-async def probe_simulated(settings: ProbeSettings) -> DevicesReport:
-    async with SimulatedRig.running() as sim:
-        return await probe_all(sim.places(), settings)
+async def probe_device_set(device_set: DeviceSet, settings: ProbeSettings) -> DevicesReport:
+    """Open the device set (the simulated one starts its simulators) and probe what its places hold."""
+    async with device_set.open() as places:
+        return await probe_all(places, settings)
 
 
 # -- output and CLI ----------------------------------------------------------------------------
@@ -532,11 +442,64 @@ def print_table(report: DevicesReport) -> None:
         console.print(f"  {note}", highlight=False)
 
 
+def profile_from_report(report: DevicesReport, base: Any) -> Any:
+    """``base`` (a :class:`~rig.profile.RigProfile`) with the first answering device of each kind filled in,
+    and a fresh pairing key when it has none (to be provisioned into the base firmware)."""
+    import dataclasses
+    import secrets
+
+    from rig.profile import with_found
+
+    def first(kind: str) -> DeviceProbe | None:
+        return next((d for d in report.devices if d.kind == kind and d.status is ProbeStatus.OK), None)
+
+    lidar, radar, robot = first(KIND_LIDAR), first(KIND_RADAR), first(KIND_BASE)
+    profile = with_found(base, lidar_serial=lidar.address if lidar else None,
+                         radar_port=radar.address if radar else None,
+                         radar_usb_serial=(radar.details.get("usb_serial") if radar else None),
+                         base_address=robot.address if robot else None)
+    if profile.robot_base.pairing_key is None:
+        profile = dataclasses.replace(profile, robot_base=dataclasses.replace(
+            profile.robot_base, pairing_key=secrets.token_hex(32)))
+    return dataclasses.replace(profile, name=base.name if base.source != "defaults" else "lab")
+
+
+def write_profile(path: Path, report: DevicesReport, base: Any, force: bool) -> Path:
+    """Write the commented profile to ``path`` (temporary name, then rename); never over a file unless ``force``."""
+    import os
+
+    from rig.profile import render_profile
+
+    if path.exists() and not force:
+        raise RigError(f"{path}: exists; give another file or --force to replace it")
+    found = ", ".join(f"{d.kind} {d.address}" for d in report.devices if d.status is ProbeStatus.OK) or "nothing"
+    header = (f"lidar-rig rig profile, written by `rig devices --write-profile` ({time.strftime('%Y-%m-%d %H:%M')}).\n"
+              f"Found: {found}.\nEvery key is checked when the profile is loaded; unknown keys are errors.\n"
+              "robot_base.pairing_key is this rig's secret: flash the same key into the base firmware\n"
+              "(drivers/robot_base/PROTOCOL.md) and keep this file out of shared folders.")
+    text = render_profile(profile_from_report(report, base), header)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.chmod(tmp, 0o600)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise RigError(f"{path}: cannot write the profile ({exc.strerror or exc})") from None
+    return path
+
+
 def cli_devices(args: argparse.Namespace) -> int:
     """Exit 0 when every device found answered its probe (also when none is attached), else 1."""
+    from rig.run import choose_device_set
+
     scan = args.scan_timeout if args.scan_timeout is not None else (1.0 if args.sim else 3.0)
     settings = ProbeSettings(probe_timeout_s=args.timeout, ble_scan_timeout_s=scan)
-    report = asyncio.run(probe_simulated(settings) if args.sim else probe_all(lab_places(), settings))
+    device_set = choose_device_set(args.sim, args.rig)
+    report = asyncio.run(probe_device_set(device_set, settings))
+    if args.write_profile:
+        written = write_profile(Path(args.write_profile), report, device_set.profile, args.force)
+        report.notes.append(f"wrote rig profile {written}")
     if args.json:
         print(json.dumps(report.as_json()))
     else:
@@ -544,6 +507,5 @@ def cli_devices(args: argparse.Namespace) -> int:
     return 0 if report.all_ok else 1
 
 
-__all__ = ["DeviceProbe", "DevicesReport", "ProbeSettings", "ProbeStatus", "SearchPlaces", "SimulatedRig",
-           "probe_all", "probe_l515", "probe_x4m05", "probe_robot_base", "scan_robot_bases", "lab_places",
-           "emulated_port_info", "cli_devices"]
+__all__ = ["DeviceProbe", "DevicesReport", "ProbeSettings", "ProbeStatus", "probe_all", "probe_device_set",
+           "probe_l515", "probe_x4m05", "probe_robot_base", "scan_robot_bases", "cli_devices", "write_profile"]

@@ -5,20 +5,22 @@ The flow (:func:`run_protocol`):
 1. the protocol's parameters (defaults from the paper, ``--set`` overrides) and the participants'
    pseudonyms are checked;
 2. the protocol is dry-run against :class:`protocols.api.PlanningRig`: the plan, its total duration
-   and every limit it checks are printed, and nothing moves if one fails (``--dry-run`` stops here);
-3. a session is created in the archive (or, with ``--resume``, reopened: finished trials are skipped);
-4. each trial: the operator is prompted to set it up, the devices record into
-   ``<session dir>/<trial>.mcap``, the base runs its motion profile as a task, a live status line
-   shows elapsed time, frames, drops, UWB rate, clock sync and battery; then the trial is added to
-   the catalog, scored against the UWB reference (:mod:`rig.score`) and the scores stored.
+   and every limit it checks (the rig profile's, which ``--set`` may only tighten) are printed, and
+   nothing moves if one fails (``--dry-run`` stops here);
+3. in the lab, every device the rig profile names must be found before anything is created;
+4. a session is created in the archive (or, with ``--resume``, reopened: finished trials are skipped);
+5. each trial: the operator is prompted to set it up, a :class:`rig.record.session.RecordingSession`
+   over the device set records into ``<session dir>/<trial>.mcap``, the base runs its motion profile
+   as a task, the console's status line shows elapsed time, frames, drops, UWB rate, clock sync and
+   battery; then the trial is added to the catalog, scored against the UWB reference
+   (:mod:`rig.score`) and the scores stored.
 
-Ctrl-C, SIGTERM or an error at any point: the base is stopped first, then the trial is marked
+Ctrl-C, SIGTERM, a lost device or any error: the base is stopped first, then the trial is marked
 aborted in its file (an event and ``outcome`` metadata) and in the catalog, and everything recorded
 is kept; the shutdown cannot be interrupted by a second Ctrl-C.
 
-With ``--sim`` each trial gets the three simulators on one scene built from the trial's
-conditions (people, distances, yaw), the base driven by the robot simulator through the real BLE
-driver (:class:`SimTrialRecording`, a :class:`rig.record.session.SimSession`).
+The lab and ``--sim`` differ only in the device set (:mod:`rig.device_set`): with ``--sim`` each
+trial gets the three simulators on one scene built from the trial's conditions.
 """
 
 from __future__ import annotations
@@ -28,8 +30,6 @@ import contextlib
 import dataclasses
 import json
 import logging
-import signal
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -50,8 +50,12 @@ from protocols.api import (
     parse_overrides,
 )
 from rig.archive import Archive, validate_pseudonym
+from rig.console import OperatorConsole
+from rig.device_set import DeviceSet, LabDeviceSet
 from rig.errors import RigError
-from rig.record.session import SimSession, SimSessionConfig
+from rig.interrupts import OperatorAbort, deferred_interrupts, reason_of, sigterm_as_abort
+from rig.record.motion import ProfileTask
+from rig.record.session import RecordingSession, SessionConfig
 
 log = logging.getLogger(__name__)
 
@@ -98,170 +102,16 @@ class RunHooks:
     """Called about every 0.25 s while a trial waits, with the seconds elapsed in that wait."""
 
 
-# -- interrupts ---------------------------------------------------------------------------------
-class OperatorAbort(KeyboardInterrupt):
-    """SIGTERM, handled like Ctrl-C."""
-
-
-@contextlib.contextmanager
-def sigterm_as_abort() -> Iterator[None]:
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def abort(_signum: int, _frame: Any) -> None:
-        raise OperatorAbort("SIGTERM")
-
-    previous = signal.signal(signal.SIGTERM, abort)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-@contextlib.contextmanager
-def deferred_interrupts() -> Iterator[list[str]]:
-    """Shutdown must run to the end: Ctrl-C/SIGTERM meanwhile are remembered, not raised."""
-    pending: list[str] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield pending
-        return
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    for sig in previous:
-        signal.signal(sig, lambda signum, _f: pending.append(signal.Signals(signum).name))
-    try:
-        yield pending
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-# -- the simulated devices of one trial --------------------------------------------------------
-class SimTrialRecording(SimSession):
-    """The three simulators on a scene built from one trial's conditions, recorded to one MCAP.
-
-    A :class:`SimSession` whose scene holds the trial's people (distance, yaw, side offset), whose
-    trial metadata are the protocol's, and whose robot driver gets the trial's travel envelope.
-    """
-
-    def __init__(self, conditions: TrialConditions, output: Path, protocol: str, session_id: str,
-                 seed: int, planned_s: float, travel_limits_m: tuple[float, float]) -> None:
-        super().__init__(SimSessionConfig(output=output, duration_s=planned_s + 30.0, distance_m=conditions.distance_m,
-                                          seed=seed, color=conditions.color,
-                                          participant=conditions.people[0].pseudonym))
-        self.conditions = conditions
-        self.protocol = protocol
-        self.session_id = session_id
-        self.planned_s = planned_s
-        self.travel_limits_m = travel_limits_m
-
-    def start(self) -> None:
-        """Recorder first (a bad destination fails before anything), then scene, devices, streams."""
-        from drivers.sim.motion import CommandedBase
-        from drivers.sim.people import PersonConfig
-        from drivers.sim.scene import Scene, SceneConfig
-
-        self.recorder.start()
-        people = [PersonConfig(pseudonym=p.pseudonym, distance_m=p.distance_m, yaw_deg=p.yaw_deg, lateral_m=p.lateral_m)
-                  for p in self.conditions.people]
-        self.scene = Scene(SceneConfig(people=people, motion=CommandedBase(), seed=self.config.seed))
-        self._start_l515()
-        self._start_x4m05()
-        self._start_robot()
-        self._write_trial_metadata()
-        self._start_streaming()
-        self.recorder.event(f"trial {self.conditions.name} start ({self.protocol}, simulators)", name="rig")
-
-    def robot_config(self) -> Any:
-        from drivers.robot_base import RobotBaseConfig
-
-        return RobotBaseConfig(travel_limits_m=self.travel_limits_m)
-
-    def _write_trial_metadata(self) -> None:
-        from rig.simulate import scene_metadata
-
-        assert self.l515 is not None and self.x4m05 is not None and self.robot is not None
-        info = self.l515.driver.info
-        self.recorder.add_metadata("trial", {
-            "protocol": self.protocol, "source": "simulator", "sensor": "l515", "session": self.session_id,
-            **self.conditions.to_json(), "duration_s": self.planned_s, "seed": self.config.seed,
-            "travel_limits_m": list(self.travel_limits_m),
-        })
-        self.recorder.add_metadata("devices", {
-            "l515": {"name": info.name, "serial": info.serial, "firmware": info.firmware,
-                     "product_line": info.product_line, "depth_unit_m": self.l515.driver.depth_unit_m},
-            "x4m05": {"port": self.x4m05.driver.port, "firmware": self.x4_firmware,
-                      "frame_rate_hz": self.x4m05.driver.frame_rate_hz},
-            "robot_base": {"name": self.robot.base.config.name, "transport": "ble (bumble virtual air)"},
-        })
-        self.recorder.add_metadata("scene", scene_metadata(self.scene))
-
-    # -- the base ---------------------------------------------------------------------------
-    def stop_base(self, timeout_s: float = 3.0) -> bool:
-        """STOP, then wait (bounded) until the base reports it is at rest; False if it did not confirm."""
-        robot = self.robot
-        if robot is None or robot.base is None:
-            return True
-        if not robot.command("stop", timeout_s=timeout_s):
-            return False
-        try:
-            robot.run(robot.base.wait_until_idle(timeout_s), timeout_s + 1.0, "wait until at rest")
-        except RigError as exc:
-            self.recorder.event(f"base not confirmed at rest: {exc}", level="error", name="robot_base")
-            return False
-        return True
-
-
-class ProfileTask:
-    """A motion profile running beside the trial: one ``move_by`` per leg, each awaited until the
-    base is at rest. Leg targets are absolute (−span, then 0, from the start) so odometry rounding
-    never accumulates into the driver's travel limits."""
-
-    def __init__(self, recording: SimTrialRecording, profile: BackAndForthProfile) -> None:
-        self.recording = recording
-        self.profile = profile
-        self.stop_event = threading.Event()
-        self.error: str | None = None
-        self._thread = threading.Thread(target=self._run, name="rig-run-motion", daemon=True)
-
-    def start(self) -> "ProfileTask":
-        self._thread.start()
-        return self
-
-    def _run(self) -> None:
-        robot = self.recording.robot
-        assert robot is not None and robot.base is not None
-        p = self.profile
-        targets = (-p.span_m, 0.0)
-        leg = 0
-        while not self.stop_event.is_set():
-            here = robot.base.latest.position_from_start_m if robot.base.latest is not None else 0.0
-            if not robot.command("move_by", distance_m=targets[leg % 2] - here, speed_m_s=p.speed_m_s,
-                                 accel_m_s2=p.accel_m_s2):
-                self.error = "the base refused a move (see /rig/events)"
-                return
-            try:
-                robot.run(robot.base.wait_until_idle(p.leg_s() + 3.0), p.leg_s() + 4.0, "leg")
-            except RigError as exc:
-                if not self.stop_event.is_set():
-                    self.error = str(exc)
-                return
-            leg += 1
-
-    def stop(self) -> None:
-        self.stop_event.set()
-        self._thread.join(timeout=self.profile.leg_s() + 6.0)
-
-
 # -- one live trial -----------------------------------------------------------------------------
 class LiveTrial:
     """:class:`protocols.api.TrialAPI` on recording devices (or a no-op for a finished trial)."""
 
-    def __init__(self, rig: "LiveRig", conditions: TrialConditions, recording: SimTrialRecording | None,
+    def __init__(self, rig: "LiveRig", conditions: TrialConditions, recording: RecordingSession | None,
                  planned_s: float) -> None:
         self.rig = rig
         self.conditions = conditions
         self.recording = recording
+        """The devices recording this trial (None for a trial finished in an earlier run)."""
         self.skipped = recording is None
         self.planned_s = planned_s
         self.started = time.monotonic()
@@ -280,7 +130,8 @@ class LiveTrial:
         if self.recording is None:
             yield
             return
-        task = ProfileTask(self.recording, profile).start()
+        assert self.recording.robot is not None
+        task = ProfileTask(self.recording.robot, profile).start()
         self.tasks.append(task)
         try:
             yield
@@ -306,16 +157,14 @@ class LiveTrial:
             self.rig.console.status(self)
             if self.rig.hooks.on_tick is not None:
                 self.rig.hooks.on_tick(self, waited)
-            self.recording.stop_event.wait(min(STATUS_PERIOD_S, max(seconds - waited, 0.0)))
+            time.sleep(min(STATUS_PERIOD_S, max(seconds - waited, 0.0)))
         self._raise_on_failure()
 
     def _raise_on_failure(self) -> None:
         assert self.recording is not None
-        if self.recording.stop_event.is_set():
-            raise RigError(f"trial {self.conditions.name}: {self.recording.stop_reason}")
-        for source in (self.recording.l515, self.recording.x4m05):
-            if source is not None and source.lost_reported:
-                raise RigError(f"trial {self.conditions.name}: {source.name} lost (see /rig/events)")
+        failure = self.recording.failure()
+        if failure is not None:
+            raise RigError(f"trial {self.conditions.name}: {failure}")
         failed = next((t.error for t in self.tasks if t.error), None)
         if failed:
             raise RigError(f"trial {self.conditions.name}: motion failed: {failed}")
@@ -349,8 +198,10 @@ class LiveRig:
     """:class:`protocols.api.RigAPI` that records: one archive session, one recording per trial."""
 
     def __init__(self, archive: Archive, session_id: str, protocol: str, participants: Sequence[str], plan: Plan,
-                 seed: int, console: "OperatorConsole", hooks: RunHooks) -> None:
+                 seed: int, console: OperatorConsole, hooks: RunHooks, device_set: DeviceSet, limits: Limits) -> None:
         self.archive = archive
+        self.device_set = device_set
+        self.plan_limits = limits
         self.session = archive.session(session_id)
         self.protocol = protocol
         self.participants = tuple(participants)
@@ -401,8 +252,9 @@ class LiveRig:
         file_name = self._fresh_name(name)
         path = self.archive.session_dir(self.session) / f"{file_name}.mcap"
         envelope = self.plan_limits.envelope_m(planned.motions[0]) if planned.motions else (-0.02, 0.02)
-        recording = SimTrialRecording(made, path, self.protocol, self.session.id, self.seed + index,
-                                      planned.duration_s, envelope)
+        recording = RecordingSession(self.device_set, SessionConfig(
+            output=path, conditions=made, trial_metadata={"protocol": self.protocol, "session": self.session.id},
+            planned_s=planned.duration_s, seed=self.seed + index, travel_limits_m=envelope))
         trial = LiveTrial(self, made, recording, planned.duration_s)
         self._current = trial
         error: BaseException | None = None
@@ -425,15 +277,13 @@ class LiveRig:
             if pending and error is None:
                 raise OperatorAbort(f"{pending[0]} during shutdown")
 
-    plan_limits: Limits  # set by run_protocol
-
     def _finish(self, trial: LiveTrial, file_name: str, analyses: Sequence[Analysis],
                 error: BaseException | None) -> TrialResult:
         """Base first, then the file (outcome marked), then the catalog, then the score."""
         recording = trial.recording
         assert recording is not None
         trial.stop_motion()
-        reason = _reason(error)
+        reason = reason_of(error)
         status = "aborted" if error is not None else "complete"
         if recording.recorder.accepting:
             if error is not None:
@@ -478,145 +328,6 @@ class LiveRig:
         return scores
 
 
-def _reason(error: BaseException | None) -> str | None:
-    if error is None:
-        return None
-    if isinstance(error, OperatorAbort):
-        return str(error) or "SIGTERM"
-    if isinstance(error, KeyboardInterrupt):
-        return "Ctrl-C"
-    return str(error).splitlines()[0] if str(error) else type(error).__name__
-
-
-# -- the operator's console ---------------------------------------------------------------------
-class OperatorConsole:
-    """Prompts, countdown, the live status line and progress bar, the plan and the summary (rich)."""
-
-    def __init__(self, assume_yes: bool, total_s: float, quiet: bool = False) -> None:
-        from rich.console import Console
-
-        console = Console(stderr=False, quiet=quiet)
-        self.console = console if console.is_terminal else Console(width=150, quiet=quiet)
-        self.assume_yes = assume_yes
-        self.total_s = total_s
-        self.done_s = 0.0
-        self._live: Any = None
-        self._progress: Any = None
-        self._task: Any = None
-        self._line = ""
-
-    def note(self, message: str) -> None:
-        self.console.print(message, highlight=False)
-
-    def prompt(self, message: str) -> None:
-        if self.assume_yes:
-            self.console.print(f"[bold]operator:[/] {message} [dim](--yes)[/]", highlight=False)
-            return
-        self._stop_live()
-        try:
-            input(f"operator: {message} ")
-        except EOFError:
-            raise RigError("no operator at the terminal (stdin closed); answer prompts with --yes") from None
-
-    def countdown(self, seconds: int) -> None:
-        for left in range(int(seconds), 0, -1):
-            self._set_line(f"starting in {left} …")
-            time.sleep(1.0)
-
-    def show_plan(self, plan: Plan) -> None:
-        from rich.table import Table
-
-        table = Table(title=f"plan: {plan.protocol} for {', '.join(plan.participants)}, {len(plan.trials)} trial(s), "
-                            f"{plan.total_s / 60:.1f} min of recording")
-        for column in ("trial", "conditions", "duration"):
-            table.add_column(column)
-        for t in plan.trials:
-            table.add_row(t.conditions.name, t.conditions.describe(), f"{t.duration_s:.0f} s")
-        self.console.print(table)
-        checks = Table(title="limit checks")
-        for column in ("check", "result", "found"):
-            checks.add_column(column)
-        for c in plan.checks:
-            checks.add_row(c.what, "[green]ok[/]" if c.ok else "[red]FAIL[/]", c.detail)
-        self.console.print(checks)
-
-    def trial_started(self, conditions: TrialConditions, index: int, count: int) -> None:
-        from rich.live import Live
-        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-        from rich.console import Group
-
-        self.note(f"[{index + 1}/{count}] {conditions.name}: {conditions.describe()}")
-        if self._progress is None:
-            self._progress = Progress(TextColumn("session"), BarColumn(), TextColumn("{task.percentage:>3.0f} %"),
-                                      TimeRemainingColumn(), console=self.console)
-            self._task = self._progress.add_task("session", total=max(self.total_s, 1.0))
-        self._line = ""
-        group = Group(self._progress, _LineRenderable(self))
-        self._live = Live(group, console=self.console, refresh_per_second=4, transient=not self.console.is_terminal)
-        self._live.start()
-
-    def _set_line(self, text: str) -> None:
-        self._line = text
-        if self._live is not None:
-            self._live.refresh()
-
-    def status(self, trial: LiveTrial) -> None:
-        s = trial.status()
-        sync = f"{s['clocks_synced']}/{s['clocks']} clocks"
-        if s["sync_scale_ms"] is not None:
-            sync += f" ±{s['sync_scale_ms']:.1f} ms"
-        battery = "–" if s["battery_pct"] is None else f"{s['battery_pct']} %"
-        self._set_line(f"{trial.conditions.name}: {s['elapsed_s']:5.1f}/{trial.planned_s:.0f} s  "
-                       f"frames {s['frames']}  drops {s['dropped']}  UWB {s['uwb_hz']:.1f} Hz  sync {sync}  "
-                       f"battery {battery}")
-        if self._progress is not None:
-            self._progress.update(self._task, completed=min(self.done_s + s["elapsed_s"], self.total_s))
-
-    def trial_finished(self, result: TrialResult, planned_s: float) -> None:
-        self.done_s += planned_s
-        self._stop_live()
-        colour = {"complete": "green", "aborted": "red", "skipped": "dim"}.get(result.status, "white")
-        pair = result.rate_pair()
-        rates = (f"LiDAR {pair.get('lidar_rate_bpm')} bpm, UWB {pair.get('uwb_rate_bpm')} bpm, "
-                 f"error {pair.get('rate_error_bpm')} bpm") if pair else (result.error or "not scored")
-        self.console.print(f"  {result.name}: [{colour}]{result.status}[/] – {rates}", highlight=False)
-
-    def _stop_live(self) -> None:
-        if self._live is not None:
-            self._live.stop()
-            self._live = None
-
-    def summary(self, result: SessionResult) -> None:
-        from rich.table import Table
-
-        self._stop_live()
-        table = Table(title=f"session {result.session_id}: {result.protocol}"
-                            + (f" (interrupted: {result.interrupted})" if result.interrupted else ""))
-        for column in ("trial", "conditions", "status", "depth Hz", "UWB Hz", "LiDAR bpm", "UWB bpm", "error bpm", "note"):
-            table.add_column(column, overflow="fold")
-
-        def num(value: Any, digits: int = 2) -> str:
-            return "–" if value is None else f"{value:.{digits}f}"
-
-        for t in result.trials:
-            pair = t.rate_pair()
-            describe = next((p.conditions.describe() for p in result.plan.trials if p.conditions.name == t.name), "")
-            table.add_row(t.name, describe, t.status, num(t.lidar_hz, 1), num(t.uwb_hz, 1),
-                          num(pair.get("lidar_rate_bpm")), num(pair.get("uwb_rate_bpm")),
-                          num(pair.get("rate_error_bpm"), 3), t.error or "")
-        self.console.print(table)
-
-
-class _LineRenderable:
-    """The live status line (re-read on every refresh)."""
-
-    def __init__(self, console: OperatorConsole) -> None:
-        self.owner = console
-
-    def __rich__(self) -> str:
-        return self.owner._line
-
-
 # -- the whole run ------------------------------------------------------------------------------
 def check_participants(participants: Sequence[str], needed: int, protocol: str) -> tuple[str, ...]:
     names = tuple(validate_pseudonym(p) for p in participants)
@@ -626,21 +337,6 @@ def check_participants(participants: Sequence[str], needed: int, protocol: str) 
     if len(set(names)) != len(names):
         raise RigError(f"participants {', '.join(names)}: the same pseudonym twice")
     return names
-
-
-def require_lab_devices() -> None:
-    """Without --sim: the lab's L515, X4M05 and base must all answer (the lab session is not wired yet)."""
-    import asyncio
-
-    from rig.devices import ProbeSettings, ProbeStatus, lab_places, probe_all
-
-    report = asyncio.run(probe_all(lab_places(), ProbeSettings(probe_timeout_s=3.0, ble_scan_timeout_s=2.0)))
-    kinds = {d.kind for d in report.devices if d.status is ProbeStatus.OK}
-    missing = sorted({"lidar", "radar", "robot-base"} - kinds)
-    if missing:
-        raise RigError(f"no lab devices found ({', '.join(missing)} missing: {'; '.join(report.notes) or 'see rig devices'}); "
-                       "use --sim for the simulated rig")
-    raise RigError("lab devices found, but recording protocols on lab devices is not wired yet; use --sim")
 
 
 def _resume_params(archive: Archive, session_id: str, protocol: str, participants: tuple[str, ...]) -> dict[str, Any]:
@@ -668,23 +364,40 @@ def resolve_params(spec: Any, overrides: dict[str, Any], stored: dict[str, Any] 
     return params
 
 
+def choose_device_set(sim: bool, rig: str | Path | None) -> DeviceSet:
+    """``--sim``: the simulated set (on ``--rig``'s profile if given, else the built-in ``sim``); else the lab's."""
+    from rig.profile import find_profile
+
+    if sim:
+        from rig.sim_device_set import SimulatedDeviceSet  # the lab path never imports a simulator
+
+        return SimulatedDeviceSet(find_profile(rig) if rig is not None else None)
+    return LabDeviceSet(find_profile(rig))
+
+
 def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
                  overrides: dict[str, Any] | None = None, root: Path | str | None = None, assume_yes: bool = True,
                  dry_run: bool = False, resume: str | None = None, hooks: RunHooks | None = None,
-                 quiet: bool = False) -> SessionResult:
+                 quiet: bool = False, rig: str | Path | None = None,
+                 device_set: DeviceSet | None = None) -> SessionResult:
     """Plan, check, record, score and catalog one protocol session (see the module docstring).
 
-    ``overrides`` are ``--set`` values (text, or typed values from Python). A KeyboardInterrupt
-    (Ctrl-C, SIGTERM) ends the session after the current trial is shut down and is re-raised.
+    The devices are ``device_set``, else the simulated set (``sim``) or the lab's from the rig
+    profile (``rig``: ``--rig``). ``overrides`` are ``--set`` values (text, or typed values from
+    Python). A KeyboardInterrupt (Ctrl-C, SIGTERM) ends the session after the current trial is
+    shut down and is re-raised.
     """
     spec = get_protocol(name)
     participants = check_participants([participant] if isinstance(participant, str) else list(participant),
                                       spec.participants, name)
     overrides = dict(overrides or {})
-    archive = Archive(root) if not dry_run or resume else None
+    device_set = device_set or choose_device_set(sim, rig)
+    profile = device_set.profile
+    archive_root = root if root is not None else profile.archive_root()
+    archive = Archive(archive_root) if resume else None  # a new session's archive is touched only once devices are found
     stored = _resume_params(archive, resume, name, participants) if resume is not None and archive else None
     params = resolve_params(spec, overrides, stored)
-    limits = Limits.of_robot_base(params.min_clearance_m)
+    limits = Limits.of_profile(profile, params.min_clearance_m)
     plan = make_plan(name, spec.run, params, participants, limits)
     console = OperatorConsole(assume_yes, plan.total_s, quiet=quiet)
     console.show_plan(plan)
@@ -696,25 +409,25 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
     if dry_run:
         console.note(f"dry run: {len(plan.trials)} trial(s), {plan.total_s:.0f} s of recording; nothing moved")
         return result
-    if not sim:
-        require_lab_devices()
-    assert archive is not None
+    device_set.check_present()
+    archive = archive or Archive(archive_root)
     with archive:
         session_id = resume or archive.create_session(
             participants[0], name, {"participants": list(participants), "params": params_json(params)},
-            devices=["lidar:l515", "uwb:x4m05", "robot_base"], notes="simulated rig" if sim else "").id
+            devices=["lidar:l515", "uwb:x4m05", "robot_base"],
+            notes=f"{device_set.source} rig, profile {profile.name} ({profile.source})").id
         result.session_id = session_id
-        rig = LiveRig(archive, session_id, name, participants, plan, params.seed, console, hooks or RunHooks())
-        rig.plan_limits = limits
+        rig_api = LiveRig(archive, session_id, name, participants, plan, params.seed, console, hooks or RunHooks(),
+                          device_set, limits)
         console.note(f"session {session_id} in {archive.root}")
         try:
             with sigterm_as_abort():
-                spec.run(rig, params)
+                spec.run(rig_api, params)
         except KeyboardInterrupt as exc:
-            result.interrupted = _reason(exc)
+            result.interrupted = reason_of(exc)
             raise
         finally:
-            result.trials = rig.results
+            result.trials = rig_api.results
             console.summary(result)
     return result
 
@@ -732,7 +445,7 @@ def session_json(result: SessionResult) -> dict[str, Any]:
 def cli_run(args: argparse.Namespace) -> int:
     """``rig run``: exit 0 when every trial completed (or was already), 1 when one was aborted or failed to score."""
     result = run_protocol(args.protocol, args.participant, sim=args.sim, overrides=parse_overrides(args.overrides),
-                          root=args.root, assume_yes=args.yes, dry_run=args.dry_run, resume=args.resume)
+                          root=args.root, assume_yes=args.yes, dry_run=args.dry_run, resume=args.resume, rig=args.rig)
     if args.json:
         print(json.dumps(session_json(result)))
     bad = [t for t in result.trials if t.status == "aborted" or (t.status == "complete" and t.error)]
@@ -740,4 +453,4 @@ def cli_run(args: argparse.Namespace) -> int:
 
 
 __all__ = ["run_protocol", "cli_run", "SessionResult", "TrialResult", "RunHooks", "LiveRig",
-           "LiveTrial", "SimTrialRecording", "OperatorConsole", "session_json"]
+           "LiveTrial", "choose_device_set", "session_json"]

@@ -346,10 +346,16 @@ class ScoreReport:
 
 
 def _radar_position(info: recording.RecordingInfo) -> np.ndarray | None:
-    """The radar's world position from the ``scene`` (simulator) or ``trial`` metadata, if recorded."""
-    for record in ("scene", "trial"):
-        value = info.metadata.get(record, {}).get("radar_position")
-        if isinstance(value, list) and len(value) == 3:
+    """The radar's position in the world frame (the LiDAR at the base's start pose), if recorded.
+
+    From the rig profile's geometry (``rig`` metadata, written by every recording session);
+    recordings made before the profile existed carried it in ``scene`` or ``trial`` metadata.
+    """
+    geometry = info.metadata.get("rig", {}).get("geometry", {})
+    candidates = [geometry.get("radar_position_m")] + [info.metadata.get(r, {}).get("radar_position")
+                                                        for r in ("scene", "trial")]
+    for value in candidates:
+        if isinstance(value, list) and len(value) == 3 and all(isinstance(v, (int, float)) for v in value):
             return np.asarray(value, float)
     return None
 

@@ -22,7 +22,8 @@ import pytest
 from drivers.l515.driver import L515, L515Config, L515DepthFrame
 from drivers.robot_base.driver import RobotBase, RobotBaseConfig
 from drivers.sim import sensors
-from rig.devices import SimulatedRig
+from rig.profile import builtin_profile
+from rig.sim_device_set import SimulatedWorld, default_conditions
 
 T = TypeVar("T")
 
@@ -62,7 +63,7 @@ def drain(camera: L515) -> list[L515DepthFrame]:
     return frames
 
 
-def chest_median_depth(sim: SimulatedRig, frame: L515DepthFrame) -> float:
+def chest_median_depth(sim: SimulatedWorld, frame: L515DepthFrame) -> float:
     """Median measured depth in the central image region, checked to be the person by the scene's truth mask.
 
     Why the centre and not the whole person: backing away brings more of the lap and legs into the
@@ -83,7 +84,7 @@ def chest_median_depth(sim: SimulatedRig, frame: L515DepthFrame) -> float:
     return float(np.median(depth[person & (depth > 0)]))
 
 
-def capture_time(sim: SimulatedRig, frame: L515DepthFrame) -> float:
+def capture_time(sim: SimulatedWorld, frame: L515DepthFrame) -> float:
     record = sim.l515.record_for(frame.frame_number)
     assert record is not None
     return record.true_time_s
@@ -96,7 +97,7 @@ def spaced(items: list, at_most: int) -> list:
     return [items[i] for i in np.linspace(0, len(items) - 1, at_most).round().astype(int)]
 
 
-async def drive_back_and_stop(sim: SimulatedRig, base: RobotBase) -> DriveLog:
+async def drive_back_and_stop(sim: SimulatedWorld, base: RobotBase) -> DriveLog:
     assert base.latest is not None
     before = base.latest.position_from_start_m
     t_command = sim.robot_base.now()
@@ -118,7 +119,7 @@ class Observation:
 
 
 async def observe_drive() -> Observation:
-    async with SimulatedRig.running(distance_m=2.0, seed=3) as sim:
+    async with SimulatedWorld.running(builtin_profile("sim"), default_conditions(2.0), seed=3) as sim:
         camera = L515(L515Config(serial=sim.l515.serial, queue_size=1024, frame_timeout_s=2.0), context=sim.l515.context)
         camera.start()
         try:

@@ -27,7 +27,6 @@ from rig.devices import (
     KIND_RADAR,
     ProbeSettings,
     ProbeStatus,
-    emulated_port_info,
     probe_l515,
     probe_robot_bases,
     probe_x4m05,
@@ -35,6 +34,7 @@ from rig.devices import (
     x4m05_ports,
 )
 from rig.errors import RigError
+from rig.sim_device_set import emulated_port_info
 
 REPO = Path(__file__).resolve().parents[1]
 NO_DBUS = "unix:path=/nonexistent/rig-test-no-system-bus"
@@ -67,6 +67,23 @@ def test_devices_sim_json_lists_one_answering_device_of_each_kind() -> None:
     assert radar["details"]["usb_id"] == "303A:1001"
     assert base["device"] == "lidar-rig-base" and base["details"]["state"] == "IDLE"
     assert 0 < base["details"]["battery_pct"] <= 100
+
+
+def test_write_profile_names_what_was_found_and_never_overwrites(tmp_path: Path) -> None:
+    from rig.profile import load_profile
+
+    target = tmp_path / "rig.toml"
+    proc = rig_cli("devices", "--sim", "--json", "--write-profile", str(target))
+    assert proc.returncode == 0, proc.stderr
+    assert f"wrote rig profile {target}" in json.loads(proc.stdout)["notes"]
+    profile = load_profile(target)
+    assert profile.lidar.serial == "f0000001" and profile.radar.usb_serial == "SIM-X4M05-0001"
+    assert profile.robot_base.address and len(profile.pairing_key_bytes or b"") == 32
+    assert oct(target.stat().st_mode & 0o777) == "0o600"  # the pairing key is a secret
+    before = target.read_bytes()
+    again = rig_cli("devices", "--sim", "--write-profile", str(target))
+    assert again.returncode == 2 and again.stderr.strip() == f"rig: error: {target}: exists; give another file or --force to replace it"
+    assert target.read_bytes() == before
 
 
 @no_hardware_here

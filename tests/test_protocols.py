@@ -21,7 +21,9 @@ from protocols import PROTOCOLS
 from protocols.api import Limits, PlanningRig, apply_overrides, make_plan, parse_overrides
 from rig import cli, recording
 from rig.archive import Archive
+from rig.connect import MissingDevice
 from rig.errors import RigError
+from rig.profile import builtin_profile
 from rig.run import LiveTrial, RunHooks, run_protocol
 
 FAST = {"trial_s": "21", "countdown_s": "2", "speeds_cm_s": "0,10"}
@@ -31,7 +33,8 @@ FAST = {"trial_s": "21", "countdown_s": "2", "speeds_cm_s": "0,10"}
 def plan_of(name: str, overrides: dict[str, str] | None = None, participants: tuple[str, ...] = ("P07", "P08")):
     spec = PROTOCOLS[name]
     params = apply_overrides(spec.params_type(), overrides or {}, name)
-    return make_plan(name, spec.run, params, participants[: spec.participants], Limits.of_robot_base(params.min_clearance_m))
+    return make_plan(name, spec.run, params, participants[: spec.participants],
+                     Limits.of_profile(builtin_profile("sim"), params.min_clearance_m))
 
 
 # -- plans, parameters, participants (no devices) -----------------------------------------------
@@ -129,10 +132,23 @@ def test_dry_run_prints_plan_duration_and_limits(tmp_path: Path, capsys: pytest.
     assert not tmp_path.exists() or not list(tmp_path.iterdir())
 
 
-def test_without_sim_and_without_lab_devices_is_one_line(tmp_path: Path) -> None:
-    with pytest.raises(RigError, match="no lab devices found") as err:
-        run_protocol("speed", "P07", sim=False, overrides=FAST, root=tmp_path, quiet=True)
-    assert "\n" not in str(err.value)
+@pytest.mark.skipif(os.environ.get("RIG_HARDWARE") == "1", reason="asserts that nothing is attached")
+def test_without_sim_and_without_lab_devices_is_one_line_naming_each(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The lab path with nothing attached: one line naming each device and where it was looked for,
+    and nothing created in the archive (no catalog, no session folder)."""
+    profile = tmp_path / "rig.toml"
+    profile.write_text('[lidar]\nserial = "f1230001"\n[radar]\nusb_serial = "X4-LAB-7"\n[robot_base]\nname = "lab-base-7"\n')
+    monkeypatch.setenv("DBUS_SYSTEM_BUS_ADDRESS", "unix:path=/nonexistent/rig-test-no-system-bus")
+    root = tmp_path / "archive"
+    with pytest.raises(MissingDevice) as err:
+        run_protocol("speed", "P07", sim=False, rig=profile, overrides=FAST, root=root, quiet=True)
+    message = str(err.value)
+    assert "\n" not in message
+    assert "L515 #f1230001 not found among librealsense devices on USB" in message
+    assert "X4M05 (USB id 303A:1001 serial X4-LAB-7) not found among serial ports" in message
+    assert "robot base (name 'lab-base-7')" in message
+    assert not root.exists()
 
 
 # -- end to end on the simulated rig ------------------------------------------------------------
@@ -142,10 +158,13 @@ class AbortDuring:
     def __init__(self, name: str, after_s: float) -> None:
         self.name, self.after_s = name, after_s
         self.trial: LiveTrial | None = None
+        self.world = None
+        """The simulated world the aborted trial ran in (it stays inspectable after the trial closed)."""
 
     def on_tick(self, trial: LiveTrial, waited_s: float) -> None:
         if trial.conditions.name == self.name and waited_s >= self.after_s:
             self.trial = trial
+            self.world = trial.recording.device_set.world
             raise KeyboardInterrupt
 
 
@@ -203,8 +222,8 @@ def test_ctrl_c_mid_trial_stops_the_base_and_keeps_a_readable_aborted_file(inter
     assert info.topics["/lidar/depth"] > 20
     assert "trial aborted: Ctrl-C" in _events(path)
     # The base had been moving (10 cm/s) and is at rest: the simulator's own physics and state …
-    assert abort.trial is not None and abort.trial.recording is not None
-    firmware = abort.trial.recording.robot_sim.firmware
+    assert abort.world is not None
+    firmware = abort.world.robot_base.firmware
     assert firmware.physics.at_rest and firmware.state == BaseState.IDLE
     # … and what the recording says: a STOP command, then telemetry at rest.
     with open(path, "rb") as stream:
@@ -273,3 +292,77 @@ def test_segmentation_protocol_stores_table_one_scores(tmp_path: Path) -> None:
         assert seg[variant]["environment_pct"] >= 0.0
         assert isinstance(seg[variant]["rel_err_below_5pct"], bool)
     assert recording.read_info(trial.path).topics["/lidar/color"] > 50
+
+
+# -- the lab path is the same code ---------------------------------------------------------------
+def test_the_lab_device_set_over_simulator_places_records_what_sim_records(interrupted, tmp_path: Path) -> None:
+    """The lab device set, from a rig profile read from TOML, over places that hold the simulators
+    (a librealsense context with the software device, a port list with the emulator's pty, a bleak
+    backend on the bumble air) runs the speed protocol end to end: the same files, the same catalog
+    rows and the same scores as ``--sim`` (whose session the ``interrupted`` fixture recorded)."""
+    import contextlib
+    import dataclasses
+
+    from rig.device_set import LabDeviceSet
+    from rig.profile import load_profile, render_profile
+    from rig.sim_device_set import SimulatedWorld, default_conditions
+
+    sim_root, sim_session, _ = interrupted
+    profile_path = tmp_path / "rig.toml"
+    profile_path.write_text(render_profile(dataclasses.replace(builtin_profile("sim"), name="lab-under-test")))
+    profile = load_profile(profile_path)
+
+    @contextlib.asynccontextmanager
+    async def simulator_places():
+        async with SimulatedWorld.running(profile, default_conditions(2.0, "P07"), seed=1) as world:
+            yield world.places()
+
+    root = tmp_path / "archive"
+    result = run_protocol("speed", "P07", device_set=LabDeviceSet(profile, places=simulator_places),
+                          overrides={**FAST, "speeds_cm_s": "0"}, root=root, quiet=True)
+    lab_archive, sim_archive = Archive(root), Archive(sim_root)
+    (lab,) = lab_archive.trials(result.session_id)
+    sim = sim_archive.trial(f"{sim_session}/speed_0")
+    assert (lab.name, lab.status) == (sim.name, sim.status) == ("speed_0", "complete")
+    assert {k: v for k, v in lab.conditions.items() if k != "session"} == \
+        {k: v for k, v in sim.conditions.items() if k != "session"}
+    assert lab.devices == sim.devices
+    lab_info = recording.read_info(lab_archive.trial_path(lab))
+    sim_info = recording.read_info(sim_archive.trial_path(sim))
+    assert set(lab_info.topics) == set(sim_info.topics)
+    assert set(lab_info.metadata) == set(sim_info.metadata) - {"scene"}  # only a simulator knows the scene
+    assert (lab_info.metadata["trial"]["source"], sim_info.metadata["trial"]["source"]) == ("lab", "simulator")
+    for device in ("l515", "x4m05", "robot_base"):
+        assert set(lab_info.metadata["devices"][device]) == set(sim_info.metadata["devices"][device])
+    assert lab_info.metadata["devices"]["robot_base"]["transport"] == sim_info.metadata["devices"]["robot_base"]["transport"]
+    assert lab_info.metadata["rig"]["name"] == "lab-under-test" and sim_info.metadata["rig"]["name"] == "sim"
+    assert lab_info.metadata["rig"]["geometry"] == sim_info.metadata["rig"]["geometry"]
+    # The same scene (seed 1, the trial's people) behind both: the same reference, and the LiDAR agrees with it.
+    _assert_scored_sensibly(lab.scores)
+    lab_pair, sim_pair = lab.scores["pairs"][0], sim.scores["pairs"][0]
+    assert abs(lab_pair["uwb_rate_bpm"] - sim_pair["uwb_rate_bpm"]) < 0.3, (lab_pair, sim_pair)
+    assert abs(lab_pair["lidar_rate_bpm"] - sim_pair["lidar_rate_bpm"]) < 1.0, (lab_pair, sim_pair)
+    assert lab_archive.verify(result.session_id) == []
+
+
+def test_a_device_lost_mid_trial_aborts_it_base_stopped_file_readable_reason_catalogued(tmp_path: Path) -> None:
+    """The L515 unplugged 3 s into a moving trial: the session ends with one line, the base is at rest,
+    the file is closed and readable, and the catalog marks the trial aborted with the reason."""
+    lost: dict[str, object] = {}
+
+    def unplug(trial: LiveTrial, waited_s: float) -> None:
+        if waited_s >= 3.0 and "world" not in lost:
+            lost["world"] = trial.recording.device_set.world
+            lost["world"].l515.unplug()
+
+    with pytest.raises(RigError, match="speed_10: l515 lost") as err:
+        run_protocol("speed", "P07", sim=True, overrides={**FAST, "speeds_cm_s": "10"}, root=tmp_path, quiet=True,
+                     hooks=RunHooks(on_tick=unplug))
+    assert "\n" not in str(err.value)
+    (trial,) = Archive(tmp_path).trials()
+    assert trial.status == "aborted" and "l515 lost" in trial.reason, trial
+    info = recording.read_info(Archive(tmp_path).trial_path(trial))
+    assert info.metadata["outcome"]["status"] == "aborted" and "l515 lost" in info.metadata["outcome"]["reason"]
+    firmware = lost["world"].robot_base.firmware
+    assert firmware.physics.at_rest and firmware.state == BaseState.IDLE
+    assert any(e.startswith("trial aborted: trial speed_10: l515 lost") for e in _events(Archive(tmp_path).trial_path(trial)))

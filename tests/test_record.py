@@ -26,7 +26,8 @@ from rig import cli
 from rig.errors import RigError
 from rig.record.recorder import TOPIC_EVENTS, TOPIC_STATS, Recorder, RecorderConfig
 from rig.record.recover import read_sync_records, recover
-from rig.record.session import SimSessionConfig, run_sim_session
+from rig.record.free_running import FreeRunning, record_free_running
+from rig.sim_device_set import SimulatedDeviceSet
 from rig.recording import decoders, iter_depth_frames, read_info
 
 REPO = Path(__file__).resolve().parents[1]
@@ -37,7 +38,8 @@ DURATION_S = 4.0
 def session(tmp_path_factory: pytest.TempPathFactory):
     path = tmp_path_factory.mktemp("record") / "trial.mcap"
     wall_start = time.time_ns()
-    summary = run_sim_session(SimSessionConfig(output=path, duration_s=DURATION_S))
+    summary, interrupted = record_free_running(SimulatedDeviceSet(), FreeRunning(output=path, duration_s=DURATION_S))
+    assert interrupted is None
     return path, summary, wall_start, time.time_ns()
 
 

@@ -185,6 +185,11 @@ class RobotBase:
     def _target(self) -> str:
         return self.config.address or self.config.name or f"with service {NUS_SERVICE_UUID}"
 
+    @property
+    def address(self) -> str | None:
+        """The BLE address of the base this driver is connected to (None while not connected)."""
+        return self._client.address if self._client is not None else None
+
     async def _find_device(self) -> BLEDevice:
         """Scan by address, name or the NUS service UUID, using the same backend as the client."""
         wanted_address = self.config.address.upper() if self.config.address else None

@@ -141,9 +141,10 @@ def run_replay(minutes: float, path: Path) -> RecordSummary:
 
 
 def run_sim(minutes: float, path: Path) -> RecordSummary:
-    from rig.record.session import SimSessionConfig, run_sim_session
+    from rig.record.free_running import FreeRunning, record_free_running
+    from rig.sim_device_set import SimulatedDeviceSet
 
-    return run_sim_session(SimSessionConfig(output=path, duration_s=minutes * 60.0))
+    return record_free_running(SimulatedDeviceSet(), FreeRunning(output=path, duration_s=minutes * 60.0))[0]
 
 
 def bench_record(args: argparse.Namespace) -> int:

@@ -28,6 +28,7 @@ from rig import messages, recording
 from rig.clock import ClockConfig, ClockSync, ProbeSample, StampSample
 from rig.clock.samples import sample_to_dict
 from rig.errors import RigError
+from rig.loop_thread import LoopThread
 from rig.record.recorder import Recorder, Stream
 
 log = logging.getLogger(__name__)
@@ -163,6 +164,7 @@ class L515Source(_ThreadedSource):
         self.clock = ClockedStream(recorder, self.stream, clock or ClockConfig(device="l515", source="stamps"))
         self._last_calibration_s = -math.inf
         self.lost_reported = False
+        self.loss_reason = ""
 
     def start(self) -> None:
         self._spawn(self._run, "record-l515")
@@ -179,9 +181,9 @@ class L515Source(_ThreadedSource):
 
     def _report_loss(self) -> None:
         if not self.lost_reported and not self._stop.is_set():
+            self.loss_reason = getattr(self.driver, "loss_reason", "") or self.driver.state.value
             self.lost_reported = True
-            reason = getattr(self.driver, "loss_reason", "") or self.driver.state.value
-            self.recorder.event(f"l515 lost: {reason}", level="error", name="l515")
+            self.recorder.event(f"l515 lost: {self.loss_reason}", level="error", name="l515")
 
     def _handle(self, frame: Any) -> None:
         arrival_s = frame.host_receive_ns / 1e9
@@ -249,6 +251,7 @@ class X4M05Source(_ThreadedSource):
         self._window_lock = threading.Lock()
         self.respirations = 0
         self.lost_reported = False
+        self.loss_reason = ""
 
     def sync_now(self) -> None:
         """One burst of time requests, before streaming starts, so the first frame is already mapped."""
@@ -283,8 +286,9 @@ class X4M05Source(_ThreadedSource):
 
         if self.driver.state == DriverState.DISCONNECTED:
             if not self.lost_reported and not self._stop.is_set():
+                self.loss_reason = f"port {self.driver.port} disconnected"
                 self.lost_reported = True
-                self.recorder.event(f"x4m05 lost: port {self.driver.port} disconnected", level="error", name="x4m05")
+                self.recorder.event(f"x4m05 lost: {self.loss_reason}", level="error", name="x4m05")
             return True
         return False
 
@@ -357,35 +361,38 @@ class X4M05Source(_ThreadedSource):
 
 # -- robot base ---------------------------------------------------------------------------------
 class RobotBaseSource:
-    """The async robot-base driver on its own event loop thread: telemetry, heartbeat clock, commands.
+    """The async robot-base driver on the session's event loop thread: telemetry, heartbeat clock, commands.
 
     Commands from other threads go through :meth:`command`, which records them on
-    /robot/command with their outcome. ``make_base`` builds and connects the
-    driver (and, in simulation, the simulator) inside the loop.
+    /robot/command with their outcome. ``make_base`` finds and connects the driver
+    inside the loop (where, in simulation, the simulated base lives too).
     """
 
     name = "robot_base"
 
-    def __init__(self, recorder: Recorder,
-                 make_base: Callable[[], Coroutine[Any, Any, Any]],
-                 close_base: Callable[[Any], Coroutine[Any, Any, None]]) -> None:
+    def __init__(self, recorder: Recorder, loop: LoopThread,
+                 make_base: Callable[[], Coroutine[Any, Any, Any]]) -> None:
         self.recorder = recorder
         self.stream = recorder.stream("robot_base")
         self.clock = ClockedStream(recorder, self.stream, ClockConfig(device="robot_base", source="probes"))
         self._make_base = make_base
-        self._close_base = close_base
         self.base: Any = None
-        self.loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self.loop.run_forever, name="record-robot-base", daemon=True)
+        self.loop = loop
         self._tasks: list[asyncio.Task[None]] = []
         self._last_probe_us = -1
         self.telemetry = 0
 
     def start(self, timeout_s: float = 15.0) -> Any:
-        """Start the loop, connect the base, start the telemetry and clock tasks; returns the driver."""
-        self._thread.start()
+        """Connect the base, start the telemetry and clock tasks; returns the driver."""
         self.base = self.run(self._start(), timeout_s, "connect")
         return self.base
+
+    def failure(self) -> str | None:
+        """The driver gave up on the base (link lost, base rebooted) or latched a fault: the trial cannot go on."""
+        base = self.base
+        if base is None:
+            return None
+        return getattr(base, "loss_reason", None) or base.fault_reason
 
     async def _start(self) -> Any:
         base = await self._make_base()
@@ -396,12 +403,7 @@ class RobotBaseSource:
 
     def run(self, coroutine: Coroutine[Any, Any, Any], timeout_s: float, what: str) -> Any:
         """Run a coroutine on the base's loop from another thread, bounded by ``timeout_s``."""
-        future = asyncio.run_coroutine_threadsafe(coroutine, self.loop)
-        try:
-            return future.result(timeout=timeout_s)
-        except TimeoutError:
-            future.cancel()
-            raise RigError(f"robot base: {what} did not finish within {timeout_s:g} s") from None
+        return self.loop.run(coroutine, timeout_s, f"robot base: {what}")
 
     def command(self, name: str, timeout_s: float = 5.0, **kwargs: float) -> bool:
         """Send one driver command (``set_velocity``, ``move_by``, ``stop``) and record it with its outcome."""
@@ -469,7 +471,7 @@ class RobotBaseSource:
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """Cancel the recording tasks and close the base (the driver sends STOP on close)."""
-        if not self._thread.is_alive():
+        if not self.loop.running:
             return
 
         async def shutdown() -> None:
@@ -477,10 +479,6 @@ class RobotBaseSource:
                 task.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
             if self.base is not None:
-                await self._close_base(self.base)
+                await self.base.close()
 
-        try:
-            self.run(shutdown(), timeout_s, "close")
-        finally:
-            self.loop.call_soon_threadsafe(self.loop.stop)
-            self._thread.join(timeout=2.0)
+        self.run(shutdown(), timeout_s, "close")

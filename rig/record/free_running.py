@@ -1,0 +1,151 @@
+"""``rig record``: a free-running recording of every stream, in the lab or on the simulated rig.
+
+No protocol: one :class:`~rig.record.session.RecordingSession` over the chosen device
+set until ``--duration`` elapses, Ctrl-C or SIGTERM, a device is lost or the disk
+fails; with ``--speed`` the base drives back and forth (first away from the person)
+within the rig profile's limits, checked like a protocol's plan before anything moves.
+Stopping: the base first, then the readers, then the file, properly closed; a second
+Ctrl-C during that shutdown is remembered, not obeyed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from protocols.api import BackAndForthProfile, Limits, Person, PlannedTrial, TrialConditions, check_plan
+from rig.archive import validate_pseudonym
+from rig.device_set import DeviceSet
+from rig.errors import RigError
+from rig.interrupts import deferred_interrupts, reason_of, sigterm_as_abort
+from rig.record.motion import ProfileTask
+from rig.record.recorder import RecordSummary
+from rig.record.session import RecordingSession, SessionConfig
+
+POLL_S = 0.25
+
+
+@dataclass(frozen=True)
+class FreeRunning:
+    """What ``rig record`` records under."""
+
+    output: Path
+    participant: str = "S01"
+    distance_m: float = 2.0
+    """The participant's distance (to their back): simulated with --sim, stated for the clearance check in the lab."""
+    duration_s: float | None = None
+    """None: until Ctrl-C."""
+    speed_m_s: float = 0.0
+    span_m: float = 0.3
+    color: bool = False
+    seed: int = 1
+
+    def conditions(self) -> TrialConditions:
+        return TrialConditions(name="free-running", people=(Person(self.participant, self.distance_m),),
+                               distance_m=self.distance_m, speed_m_s=self.speed_m_s,
+                               span_m=self.span_m if self.speed_m_s > 0 else 0.0, color=self.color)
+
+    def motion(self) -> BackAndForthProfile | None:
+        return BackAndForthProfile(self.speed_m_s, self.span_m) if self.speed_m_s > 0 else None
+
+
+def check_free_running(run: FreeRunning, limits: Limits) -> tuple[float, float]:
+    """The plan checks a protocol trial gets (speed, travel, clearance, range); the driver's travel envelope."""
+    validate_pseudonym(run.participant)
+    if run.duration_s is not None and not (run.duration_s > 0 and run.duration_s < float("inf")):
+        raise RigError(f"--duration {run.duration_s}: must be a finite number of seconds > 0")
+    motion = run.motion()
+    planned = PlannedTrial(run.conditions(), None, duration_s=limits.min_trial_s,
+                           motions=[motion] if motion is not None else [])
+    failures = [c for c in check_plan([planned], limits) if not c.ok]
+    if failures:
+        raise RigError(f"limit check failed, nothing moved: {failures[0].what.removeprefix('free-running: ')}: "
+                       f"{failures[0].detail}")
+    return limits.envelope_m(motion) if motion is not None else (-0.02, 0.02)
+
+
+def record_free_running(device_set: DeviceSet, run: FreeRunning,
+                        on_started: Callable[[RecordingSession], None] | None = None) -> tuple[RecordSummary, str | None]:
+    """Record until the duration, a failure, Ctrl-C or SIGTERM; returns the summary and the interruption (or None)."""
+    limits = Limits.of_profile(device_set.profile, device_set.profile.robot_base.min_clearance_m)
+    envelope = check_free_running(run, limits)
+    device_set.check_present()
+    session = RecordingSession(device_set, SessionConfig(
+        output=run.output, conditions=run.conditions(), trial_metadata={"protocol": "free-running"},
+        planned_s=run.duration_s, seed=run.seed, travel_limits_m=envelope))
+    mover: ProfileTask | None = None
+    interrupted: str | None = None
+    try:
+        with sigterm_as_abort():
+            try:
+                session.start()
+                motion = run.motion()
+                if motion is not None:
+                    assert session.robot is not None
+                    mover = ProfileTask(session.robot, motion).start()
+                if on_started is not None:
+                    on_started(session)
+                _wait(session, run.duration_s, mover)
+            except KeyboardInterrupt as exc:
+                interrupted = reason_of(exc)
+                session.request_stop(interrupted or "Ctrl-C")
+    finally:
+        with deferred_interrupts() as pending:
+            if mover is not None:
+                mover.stop_event.set()
+                session.stop_base()
+                mover.stop()
+            summary = session.close()
+        if pending and interrupted is None:
+            interrupted = f"{pending[0]} during shutdown"
+    if summary.error:
+        raise RigError(summary.error)
+    if interrupted is None and session.stop_reason not in ("duration reached", ""):
+        raise RigError(f"{summary.path}: recording stopped early: {session.stop_reason} "
+                       f"(the file is closed and readable up to there)")
+    return summary, interrupted
+
+
+def _wait(session: RecordingSession, duration_s: float | None, mover: ProfileTask | None) -> None:
+    """Until the duration elapses or the session fails (a lost device, the disk, the base's motion)."""
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    while (failure := session.failure()) is None:
+        if mover is not None and mover.error:
+            session.request_stop(f"motion failed: {mover.error}")
+            return
+        remaining = None if deadline is None else deadline - time.monotonic()
+        if remaining is not None and remaining <= 0:
+            session.request_stop("duration reached")
+            return
+        time.sleep(POLL_S if remaining is None else min(remaining, POLL_S))
+    session.request_stop(failure)
+
+
+def cli_record(args: argparse.Namespace) -> int:
+    """``rig record``: exit 0 when the recording ran its course, 130 when Ctrl-C/SIGTERM cut it short."""
+    from rich.console import Console
+
+    from rig.run import choose_device_set
+
+    device_set = choose_device_set(args.sim, args.rig)
+    prefix = "sim" if device_set.simulated else "lab"
+    output = Path(args.output or time.strftime(f"recordings/{prefix}-%Y%m%d-%H%M%S.mcap"))
+    run = FreeRunning(output=output, participant=args.participant, distance_m=args.distance,
+                      duration_s=args.duration, speed_m_s=args.speed, span_m=args.span, color=args.color,
+                      seed=args.seed)
+    console = Console(stderr=True)
+    until = f"for {args.duration:g} s" if args.duration else "until Ctrl-C"
+    summary, interrupted = record_free_running(device_set, run, on_started=lambda _s: console.print(
+        f"recording to {output} {until}: all devices streaming ({device_set.source}, profile "
+        f"{device_set.profile.name})", soft_wrap=True))
+    total = sum(summary.messages.values())
+    dropped = sum(summary.dropped.values())
+    print(f"wrote {summary.path}: {total} messages over {summary.seconds:.1f} s, {dropped} dropped, "
+          f"{summary.bytes_written / 1e6:.1f} MB" + (f" (interrupted: {interrupted})" if interrupted else ""))
+    return 130 if interrupted else 0
+
+
+__all__ = ["FreeRunning", "record_free_running", "cli_record", "check_free_running"]
