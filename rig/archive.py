@@ -12,14 +12,20 @@ or an e-mail address before anything is written.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
+import fcntl
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
+import socket
 import sqlite3
+import sys
 import zipfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -29,14 +35,20 @@ from rig.errors import RigError
 if TYPE_CHECKING:
     from rig.recording import RecordingInfo
 
+log = logging.getLogger(__name__)
+
 # rig.recording (mcap, protobuf, numpy) is imported where files are read, so that building
 # the CLI parser (which declares `rig sessions` from here) stays fast.
 
 SCHEMA_VERSION = 2
-"""2: trials carry the reason a trial ended early (``reason``)."""
+"""2: trials are catalogued as ``recording`` before their first byte, carry the reason a trial ended
+early (``reason``) and, once recovered, the killed file they were rebuilt from (``original``)."""
 CATALOG_NAME = "catalog.sqlite"
 MANIFEST_NAME = "manifest.json"
-STATUSES = ("complete", "aborted", "recovered")
+LOCK_NAME = ".rig-session.lock"
+STATUSES = ("recording", "complete", "aborted", "interrupted", "recovered")
+"""``recording``: a writer is (or was, if it was killed) recording it; ``interrupted``: its writer died
+or its file could not be closed; ``recovered``: rebuilt from an interrupted file by ``rig recover``."""
 ENV_ROOT = "RIG_RECORDINGS"
 
 _SCHEMA = """
@@ -61,10 +73,11 @@ CREATE TABLE IF NOT EXISTS trials (
     duration_s REAL,
     devices TEXT NOT NULL DEFAULT '[]',
     conditions TEXT NOT NULL DEFAULT '{}',
-    status TEXT NOT NULL CHECK (status IN ('complete', 'aborted', 'recovered')),
+    status TEXT NOT NULL CHECK (status IN ('recording', 'complete', 'aborted', 'interrupted', 'recovered')),
     scores TEXT,
     added_at TEXT NOT NULL,
-    reason TEXT NOT NULL DEFAULT ''
+    reason TEXT NOT NULL DEFAULT '',
+    original TEXT NOT NULL DEFAULT ''
 );
 CREATE INDEX IF NOT EXISTS trials_by_session ON trials(session_id);
 """
@@ -97,6 +110,14 @@ def _safe_name(value: str, what: str) -> str:
     if not _SAFE_NAME.match(value):
         raise RigError(f"{what} {value!r}: use letters, digits, '.', '-' or '_' (it becomes a file name)")
     return value
+
+
+def _describe_holder(text: str) -> str:
+    try:
+        holder = json.loads(text)
+        return f"pid {holder['pid']} on {holder['host']} since {holder['since']} (rig {holder['command']})"
+    except (ValueError, KeyError, TypeError):
+        return "another process"
 
 
 def default_root() -> Path:
@@ -133,7 +154,7 @@ def devices_of(info: RecordingInfo) -> list[str]:
     sensor = info.metadata.get("trial", {}).get("sensor")
     for topic, count in info.topics.items():
         head = topic.strip("/").split("/")[0]
-        if count and head not in ("tf", "sim", "pipeline", ""):
+        if count and head not in ("tf", "sim", "pipeline", "clock", "rig", ""):
             devices.add(f"{head}:{sensor}" if head == "lidar" and sensor else head)
     return sorted(devices)
 
@@ -170,6 +191,8 @@ class Trial:
     added_at: str
     reason: str = ""
     """Why the trial ended early (Ctrl-C, a lost device, …); empty for a complete one."""
+    original: str = ""
+    """For a recovered trial: the interrupted file it was rebuilt from (relative to the root)."""
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -182,7 +205,7 @@ class Problem:
     trial_id: str
     path: Path
     kind: str
-    """missing | modified | unreadable"""
+    """missing | modified | unreadable | interrupted | unscored | uncatalogued"""
     detail: str
 
     def line(self) -> str:
@@ -242,8 +265,13 @@ class Archive:
             row = self.db.execute("SELECT max(version) AS v FROM schema_version").fetchone()
             if row["v"] is None:
                 self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
-            elif row["v"] == 1:  # version 1 had no reason column
-                self.db.execute("ALTER TABLE trials ADD COLUMN reason TEXT NOT NULL DEFAULT ''")
+            elif row["v"] == 1:  # SQLite cannot alter a CHECK: rebuild the trials table with the new columns
+                self.db.execute("ALTER TABLE trials RENAME TO trials_v1")
+                self.db.executescript(_SCHEMA)
+                self.db.execute("INSERT INTO trials(id, session_id, name, path, sha256, size_bytes, duration_s, devices, "
+                                "conditions, status, scores, added_at) SELECT id, session_id, name, path, sha256, "
+                                "size_bytes, duration_s, devices, conditions, status, scores, added_at FROM trials_v1")
+                self.db.execute("DROP TABLE trials_v1")
                 self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
             elif row["v"] > SCHEMA_VERSION:
                 raise RigError(f"{self.catalog_path}: catalog schema version {row['v']} is newer than this rig's "
@@ -258,6 +286,69 @@ class Archive:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    @contextlib.contextmanager
+    def _write_transaction(self) -> Iterator[None]:
+        """BEGIN IMMEDIATE: take SQLite's write lock first, so reads and the write that depends on them are atomic."""
+        self.db.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+        except BaseException:
+            self.db.rollback()
+            raise
+        self.db.commit()
+
+    @contextlib.contextmanager
+    def lock_session(self, session_id: str) -> Iterator[None]:
+        """One writer per session: held while a ``rig run`` records into it.
+
+        An advisory ``flock`` on ``<session dir>/.rig-session.lock``, released by the kernel when the
+        holder dies, so a stale lock of a killed process is taken over (with a warning naming it);
+        a live holder is named in a one-line refusal.
+        """
+        folder = self.session_dir(self.session(session_id))
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / LOCK_NAME
+        handle = open(path, "a+", encoding="utf-8")
+        try:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = _describe_holder(handle.read())
+                raise RigError(f"session {session_id} is being recorded by {holder}; one writer per session") from None
+            handle.seek(0)
+            previous = handle.read().strip()
+            if previous:
+                log.warning("session %s: taking over the lock of %s, which is no longer running", session_id,
+                            _describe_holder(previous))
+            handle.seek(0)
+            handle.truncate()
+            handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": _now(),
+                                     "command": " ".join(sys.argv[1:])[:300]}))
+            handle.flush()
+            try:
+                yield
+            finally:
+                handle.seek(0)
+                handle.truncate()
+                handle.flush()
+                fcntl.flock(handle, fcntl.LOCK_UN)
+        finally:
+            handle.close()
+
+    def session_locked(self, session_id: str) -> bool:
+        """Whether a live writer holds the session's lock (a trial catalogued ``recording`` is then really recording)."""
+        path = self.session_dir(self.session(session_id)) / LOCK_NAME
+        if not path.exists():
+            return False
+        with open(path, "a+", encoding="utf-8") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            fcntl.flock(handle, fcntl.LOCK_UN)
+        return False
+
     # -- sessions ------------------------------------------------------------------------------
     def create_session(self, participant: str, protocol: str, conditions: dict[str, Any] | None = None,
                        devices: list[str] | None = None, notes: str = "", date: str | None = None) -> Session:
@@ -270,9 +361,10 @@ class Archive:
         except ValueError as exc:
             raise RigError(f"session date {date!r}: expected YYYY-MM-DD") from exc
         prefix = f"{date}_{participant}_{protocol}_"
-        taken = self.db.execute("SELECT count(*) AS n FROM sessions WHERE id LIKE ?", (prefix + "%",)).fetchone()["n"]
-        session_id = f"{prefix}{taken + 1}"
-        with self.db:
+        with self._write_transaction():  # the number is taken and used under one write lock: no two writers collide
+            taken = [r["id"] for r in self.db.execute("SELECT id FROM sessions WHERE id LIKE ?", (prefix + "%",))]
+            numbers = [int(t[len(prefix):]) for t in taken if t[len(prefix):].isdigit()]
+            session_id = f"{prefix}{max(numbers, default=0) + 1}"
             self.db.execute(
                 "INSERT INTO sessions(id, date, participant, protocol, conditions, devices, notes, created_at) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
@@ -339,6 +431,89 @@ class Archive:
                  _now(), reason if reason is not None else str(info.metadata.get("outcome", {}).get("reason", ""))))
         return self.trial(f"{session.id}/{name}")
 
+    def begin_trial(self, session_id: str, name: str) -> Trial:
+        """Catalogue a trial as ``recording`` before its first byte is written (``<session dir>/<name>.mcap``).
+
+        If its writer is killed, the row stays ``recording`` with its lock gone: ``verify`` reports it
+        as interrupted and ``rig run --resume`` recovers it.
+        """
+        session = self.session(session_id)
+        name = _safe_name(name, "trial name")
+        target = self.session_dir(session) / f"{name}.mcap"
+        with self._write_transaction():
+            if self.db.execute("SELECT 1 FROM trials WHERE id = ?", (f"{session.id}/{name}",)).fetchone():
+                raise RigError(f"trial {name!r} already exists in session {session.id}")
+            if target.exists():
+                raise RigError(f"{target}: exists but is not in the catalog; remove it or choose another trial name")
+            self.db.execute(
+                "INSERT INTO trials(id, session_id, name, path, sha256, size_bytes, duration_s, devices, conditions, "
+                "status, scores, added_at) VALUES (?, ?, ?, ?, '', 0, NULL, '[]', '{}', 'recording', NULL, ?)",
+                (f"{session.id}/{name}", session.id, name, target.relative_to(self.root).as_posix(), _now()))
+        return self.trial(f"{session.id}/{name}")
+
+    def finish_trial(self, trial_id: str, status: str, reason: str = "") -> Trial:
+        """A trial's file is closed: read its metadata, devices, duration and sha256 into its row.
+
+        A file that cannot be read leaves the trial ``interrupted`` with the reason, and raises.
+        """
+        from rig import recording
+
+        if status not in STATUSES or status == "recording":
+            raise RigError(f"trial status {status!r}: expected complete, aborted, interrupted or recovered")
+        trial = self.trial(trial_id)
+        path = self.trial_path(trial)
+        try:
+            info = recording.read_info(path)
+            duration = recording_duration_s(path)
+        except (RigError, OSError) as exc:
+            why = f"{reason + '; ' if reason else ''}file not readable: {exc}"
+            self.mark_trial(trial_id, "interrupted", why)
+            raise RigError(f"{trial_id}: {why}") from None
+        conditions = {k: v for k, v in info.metadata.get("trial", {}).items()
+                      if k not in ("protocol", "source", "truth_mean_rate_bpm")}
+        with self._write_transaction():
+            self.db.execute("UPDATE trials SET sha256 = ?, size_bytes = ?, duration_s = ?, devices = ?, conditions = ?, "
+                            "status = ?, reason = ? WHERE id = ?",
+                            (sha256_of(path), path.stat().st_size, duration, json.dumps(devices_of(info)),
+                             json.dumps(conditions), status, reason, trial_id))
+        return self.trial(trial_id)
+
+    def forget_trial(self, trial_id: str) -> None:
+        """Drop a trial that was catalogued ``recording`` but whose file was never created (nothing recorded)."""
+        trial = self.trial(trial_id)
+        if trial.status != "recording" or self.trial_path(trial).exists():
+            raise RigError(f"{trial_id}: only a trial that never wrote a byte can be forgotten")
+        with self._write_transaction():
+            self.db.execute("DELETE FROM trials WHERE id = ?", (trial_id,))
+
+    def mark_trial(self, trial_id: str, status: str, reason: str | None = None) -> Trial:
+        """Change a trial's status (and, if given, its reason) only; its file is not read."""
+        if status not in STATUSES:
+            raise RigError(f"trial status {status!r}: expected one of {', '.join(STATUSES)}")
+        self.trial(trial_id)
+        with self._write_transaction():
+            self.db.execute("UPDATE trials SET status = ?, reason = coalesce(?, reason) WHERE id = ?",
+                            (status, reason, trial_id))
+        return self.trial(trial_id)
+
+    def recover_trial(self, trial_id: str) -> Trial:
+        """An interrupted trial's file rebuilt by ``rig recover`` beside it; the row points at the rebuilt file
+        (status ``recovered``) and keeps the interrupted one as ``original``: nothing is deleted."""
+        from rig.record.recover import recover
+
+        trial = self.trial(trial_id)
+        source = self.trial_path(trial)
+        if not source.is_file():
+            raise RigError(f"{trial_id}: {source} is missing; nothing to recover")
+        target = source.with_name(f"{source.stem}.recovered.mcap")
+        result = recover(source, target)
+        reason = (f"{trial.reason + '; ' if trial.reason else ''}interrupted (writer gone); "
+                  f"recovered {sum(t.count for t in result.topics.values())} messages from {source.name}")
+        with self._write_transaction():
+            self.db.execute("UPDATE trials SET path = ?, original = ?, status = 'interrupted' WHERE id = ?",
+                            (target.relative_to(self.root).as_posix(), trial.path, trial_id))
+        return self.finish_trial(trial_id, "recovered", reason)
+
     def trial(self, trial_id: str) -> Trial:
         row = self.db.execute("SELECT * FROM trials WHERE id = ?", (trial_id,)).fetchone()
         if row is None:
@@ -349,7 +524,8 @@ class Archive:
     def _trial(row: sqlite3.Row) -> Trial:
         return Trial(row["id"], row["session_id"], row["name"], row["path"], row["sha256"], row["size_bytes"],
                      row["duration_s"], json.loads(row["devices"]), json.loads(row["conditions"]), row["status"],
-                     json.loads(row["scores"]) if row["scores"] else None, row["added_at"], row["reason"])
+                     json.loads(row["scores"]) if row["scores"] else None, row["added_at"], row["reason"],
+                     row["original"])
 
     def trials(self, session: str | None = None, status: str | None = None) -> list[Trial]:
         rows = self.db.execute(
@@ -369,15 +545,6 @@ class Archive:
         row = self.db.execute("SELECT * FROM trials WHERE path = ?", (relative,)).fetchone()
         return self._trial(row) if row else None
 
-    def mark_trial(self, trial_id: str, status: str) -> Trial:
-        """Set completeness (``complete`` / ``aborted`` / ``recovered``)."""
-        if status not in STATUSES:
-            raise RigError(f"trial status {status!r}: expected one of {', '.join(STATUSES)}")
-        self.trial(trial_id)
-        with self.db:
-            self.db.execute("UPDATE trials SET status = ? WHERE id = ?", (status, trial_id))
-        return self.trial(trial_id)
-
     def set_scores(self, trial_id: str, scores: dict[str, Any]) -> Trial:
         self.trial(trial_id)
         with self.db:
@@ -386,26 +553,47 @@ class Archive:
 
     # -- integrity and export ------------------------------------------------------------------
     def verify(self, session: str | None = None) -> list[Problem]:
-        """Re-read every trial file (of one session, or all): missing, modified (sha256) or unreadable."""
+        """Everything that is not as the catalog says: a trial file missing, modified (sha256) or unreadable;
+        a trial interrupted (its writer died) or complete but unscored; a recording in a session folder that
+        the catalog does not know."""
         from rig import recording
 
-        if session is not None:
-            self.session(session)
+        sessions = [self.session(session)] if session is not None else self.sessions()
         problems = []
-        for trial in self.trials(session):
-            path = self.trial_path(trial)
-            if not path.is_file():
-                problems.append(Problem(trial.id, path, "missing", "no such file"))
-                continue
-            digest = sha256_of(path)
-            if digest != trial.sha256:
-                problems.append(Problem(trial.id, path, "modified",
-                                        f"sha256 {digest[:12]}… differs from the catalog's {trial.sha256[:12]}…"))
-                continue
-            try:
-                recording.read_info(path)
-            except RigError as exc:
-                problems.append(Problem(trial.id, path, "unreadable", str(exc)))
+        for s in sessions:
+            locked = self.session_locked(s.id)
+            known: set[str] = set()
+            for trial in self.trials(s.id):
+                path = self.trial_path(trial)
+                known.update({trial.path, trial.original})
+                if trial.status == "recording" and locked:
+                    continue  # being recorded now
+                if trial.status in ("recording", "interrupted"):
+                    problems.append(Problem(trial.id, path, "interrupted",
+                                            trial.reason or "its writer stopped before closing the file; "
+                                            "rig run --resume recovers it"))
+                    continue
+                if not path.is_file():
+                    problems.append(Problem(trial.id, path, "missing", "no such file"))
+                    continue
+                digest = sha256_of(path)
+                if digest != trial.sha256:
+                    problems.append(Problem(trial.id, path, "modified",
+                                            f"sha256 {digest[:12]}… differs from the catalog's {trial.sha256[:12]}…"))
+                    continue
+                try:
+                    recording.read_info(path)
+                except RigError as exc:
+                    problems.append(Problem(trial.id, path, "unreadable", str(exc)))
+                    continue
+                if trial.status == "complete" and trial.scores is None:
+                    problems.append(Problem(trial.id, path, "unscored", "complete but never scored; rig run --resume "
+                                                                        "or rig score scores it"))
+            folder = self.session_dir(s)
+            for path in sorted(folder.glob("*.mcap")) if folder.is_dir() else []:
+                if path.relative_to(self.root).as_posix() not in known:
+                    problems.append(Problem(f"{s.id}/{path.stem}", path, "uncatalogued",
+                                            "a recording in the session folder that the catalog does not list"))
         return problems
 
     def manifest(self, session_id: str) -> dict[str, Any]:
@@ -413,14 +601,22 @@ class Archive:
         return {"schema_version": SCHEMA_VERSION, "exported_at": _now(), "session": session.to_json(),
                 "trials": [t.to_json() | {"file": Path(t.path).name} for t in self.trials(session_id)]}
 
-    def export(self, session_id: str, output: str | Path) -> Path:
-        """The session's files, their ``.score.json`` and a ``manifest.json`` into a folder or a ``.zip``."""
-        problems = self.verify(session_id)
-        if problems:
-            raise RigError(f"session {session_id}: {len(problems)} file(s) fail verification, first: {problems[0].line()}")
+    def export(self, session_id: str, output: str | Path, force: bool = False) -> Path:
+        """The session's files, their ``.score.json`` and a ``manifest.json`` into a folder or a ``.zip``.
+
+        Refused while a file fails its checksum or cannot be read; written under a temporary name and
+        renamed when complete; an existing output is kept unless ``force``.
+        """
+        from rig.outputs import atomic_output
+
+        damaged = [p for p in self.verify(session_id) if p.kind in ("missing", "modified", "unreadable")]
+        if damaged:
+            raise RigError(f"session {session_id}: {len(damaged)} file(s) fail verification, first: {damaged[0].line()}")
         manifest = self.manifest(session_id)
         files = []
         for trial in self.trials(session_id):
+            if trial.status == "recording":
+                continue
             path = self.trial_path(trial)
             files.append(path)
             score = path.with_name(path.stem + ".score.json")
@@ -429,17 +625,21 @@ class Archive:
         output = Path(output)
         text = json.dumps(manifest, indent=1)
         if output.suffix == ".zip":
-            output.parent.mkdir(parents=True, exist_ok=True)
-            with zipfile.ZipFile(output, "w", compression=zipfile.ZIP_STORED) as archive:  # MCAP is zstd already
-                archive.writestr(f"{session_id}/{MANIFEST_NAME}", text)
-                for path in files:
-                    archive.write(path, f"{session_id}/{path.name}")
+            with atomic_output(output, force=force) as partial:
+                with zipfile.ZipFile(partial, "w", compression=zipfile.ZIP_STORED) as archive:  # MCAP is zstd already
+                    archive.writestr(f"{session_id}/{MANIFEST_NAME}", text)
+                    for path in files:
+                        archive.write(path, f"{session_id}/{path.name}")
             return output
+        try:
+            output.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise RigError(f"{output}: cannot make the export folder ({exc.strerror or exc})") from None
         folder = output / session_id
-        folder.mkdir(parents=True, exist_ok=True)
-        for path in files:
-            shutil.copy2(path, folder / path.name)
-        (folder / MANIFEST_NAME).write_text(text)
+        with atomic_output(folder, force=force, directory=True) as partial:
+            for path in files:
+                shutil.copy2(path, partial / path.name)
+            (partial / MANIFEST_NAME).write_text(text)
         return folder
 
 
@@ -462,6 +662,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     export = sub.add_parser("export", help="a session's files and a JSON manifest into a folder or .zip")
     export.add_argument("session")
     export.add_argument("-o", "--output", required=True, help="a folder, or FILE.zip")
+    export.add_argument("--force", action="store_true", help="replace an existing export of this session")
     create = sub.add_parser("create", help="start a session")
     create.add_argument("--participant", required=True, help="pseudonym, e.g. P07")
     create.add_argument("--protocol", required=True)
@@ -510,7 +711,7 @@ def run_sessions(args: argparse.Namespace) -> int:
             print(f"{checked} trial(s) checked, {len(problems)} problem(s)")
             return 1 if problems else 0
         if command == "export":
-            print(f"wrote {archive.export(args.session, args.output)}")
+            print(f"wrote {archive.export(args.session, args.output, force=args.force)}")
             return 0
         if command == "create":
             session = archive.create_session(args.participant, args.protocol, parse_conditions(args.condition),

@@ -250,6 +250,7 @@ def _add_recover(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("recover", help="turn a killed recorder's MCAP (no summary) into a valid file")
     p.add_argument("file", help="the damaged .mcap")
     p.add_argument("-o", "--output", default=None, help="where to write (default: FILE.recovered.mcap)")
+    p.add_argument("--force", action="store_true", help="replace an existing output file")
 
     def run(args: argparse.Namespace) -> int:
         from rig.record.recover import cli_recover
@@ -263,6 +264,7 @@ def _add_resync(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("resync", help="re-map device timestamps of a recording with clocks refitted over the whole trial")
     p.add_argument("file", help="a recording made by `rig record` (it carries /clock/<device> samples)")
     p.add_argument("-o", "--output", default=None, help="where to write (default: FILE.resynced.mcap)")
+    p.add_argument("--force", action="store_true", help="replace an existing output file")
 
     def run(args: argparse.Namespace) -> int:
         from rig.record.resync import cli_resync
@@ -368,6 +370,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("rig: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - the one guard: a bug is one line and a log file, never a traceback
+        from rig.crash_log import one_line, write_crash_log
+
+        log = write_crash_log(exc, sys.argv[1:] if argv is None else list(argv))
+        where = f"; the traceback is in {log}" if log is not None else "; no folder was writable for the traceback"
+        print(f"rig: internal error: {one_line(exc)}{where}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

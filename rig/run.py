@@ -225,6 +225,24 @@ class LiveRig:
         return any(t.status == "complete" and (t.name == name or t.name.startswith(f"{name}-"))
                    for t in self.archive.trials(self.session.id))
 
+    def _complete(self, name: str, unscored: bool = False) -> Any:
+        """The catalogued complete trial of this name or a retry of it (only an unscored one if asked)."""
+        return next((t for t in self.archive.trials(self.session.id)
+                     if t.status == "complete" and (t.name == name or t.name.startswith(f"{name}-"))
+                     and (not unscored or t.scores is None)), None)
+
+    def recover_interrupted(self) -> None:
+        """A resumed session: trials whose writer was killed are rebuilt and catalogued ``recovered``."""
+        for t in self.archive.trials(self.session.id):
+            if t.status not in ("recording", "interrupted") or t.original:
+                continue
+            try:
+                recovered = self.archive.recover_trial(t.id)
+                self.console.note(f"{t.name}: interrupted in an earlier run; {recovered.reason}")
+            except RigError as exc:
+                self.archive.mark_trial(t.id, "interrupted", f"{t.reason + '; ' if t.reason else ''}not recoverable: {exc}")
+                self.console.note(f"{t.name}: interrupted in an earlier run and not recoverable: {exc}")
+
     def _fresh_name(self, name: str) -> str:
         """``name``, or ``name-2``, ``name-3`` … when aborted attempts hold the earlier names."""
         taken = {t.name for t in self.archive.trials(self.session.id)}
@@ -242,7 +260,12 @@ class LiveRig:
         planned = self._planned[name]
         if self.finished(name):
             self.console.note(f"{name}: finished in an earlier run, skipped")
-            self.results.append(TrialResult(name, made.to_json(), "skipped"))
+            skipped = TrialResult(name, made.to_json(), "skipped")
+            unscored = self._complete(name, unscored=True)
+            if unscored is not None:  # its scoring was killed: score it now
+                self.console.note(f"{unscored.name}: complete but never scored")
+                skipped.scores = self._score(unscored.id, self.archive.trial_path(unscored), made, analyses)
+            self.results.append(skipped)
             self.console.done_s += planned.duration_s
             yield LiveTrial(self, made, None, planned.duration_s)
             return
@@ -250,7 +273,8 @@ class LiveRig:
             self.console.prompt(setup)
         index = list(self._planned).index(name)
         file_name = self._fresh_name(name)
-        path = self.archive.session_dir(self.session) / f"{file_name}.mcap"
+        catalogued = self.archive.begin_trial(self.session.id, file_name)  # before the first byte: a kill shows
+        path = self.archive.trial_path(catalogued)
         envelope = self.plan_limits.envelope_m(planned.motions[0]) if planned.motions else (-0.02, 0.02)
         recording = RecordingSession(self.device_set, SessionConfig(
             output=path, conditions=made, trial_metadata={"protocol": self.protocol, "session": self.session.id},
@@ -271,13 +295,13 @@ class LiveRig:
         finally:
             self._current = None
             with deferred_interrupts() as pending:
-                result = self._finish(trial, file_name, analyses, error)
+                result = self._finish(trial, catalogued.id, analyses, error)
             self.results.append(result)
             self.console.trial_finished(result, planned.duration_s)
             if pending and error is None:
                 raise OperatorAbort(f"{pending[0]} during shutdown")
 
-    def _finish(self, trial: LiveTrial, file_name: str, analyses: Sequence[Analysis],
+    def _finish(self, trial: LiveTrial, trial_id: str, analyses: Sequence[Analysis],
                 error: BaseException | None) -> TrialResult:
         """Base first, then the file (outcome marked), then the catalog, then the score."""
         recording = trial.recording
@@ -298,15 +322,19 @@ class LiveRig:
         seconds = max(summary.seconds, 1e-3)
         result.lidar_hz = summary.messages.get("/lidar/depth", 0) / seconds
         result.uwb_hz = summary.messages.get("/uwb/baseband", 0) / seconds
-        if not summary.path.exists():
+        if summary.error and status == "complete":
+            status = result.status = "aborted"
+            reason = result.error = summary.error
+        if not summary.path.exists():  # nothing was recorded (the recorder could not start)
+            self.archive.forget_trial(trial_id)
             return result
         try:
-            catalogued = self.archive.add_trial(self.session.id, summary.path, file_name, status=status)
-        except RigError as exc:
-            result.error = f"{reason + '; ' if reason else ''}not catalogued: {exc}"
+            self.archive.finish_trial(trial_id, status, reason or "")
+        except RigError as exc:  # unreadable: catalogued interrupted, with the reason
+            result.status, result.error = "aborted", str(exc)
             return result
         if status == "complete":
-            result.scores = self._score(catalogued.id, summary.path, trial.conditions, analyses)
+            result.scores = self._score(trial_id, summary.path, trial.conditions, analyses)
             if "error" in result.scores:
                 result.error = result.scores["error"]
         return result
@@ -421,7 +449,9 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
                           device_set, limits)
         console.note(f"session {session_id} in {archive.root}")
         try:
-            with sigterm_as_abort():
+            with archive.lock_session(session_id), sigterm_as_abort():
+                if resume:
+                    rig_api.recover_interrupted()
                 spec.run(rig_api, params)
         except KeyboardInterrupt as exc:
             result.interrupted = reason_of(exc)

@@ -91,6 +91,10 @@ def test_queries_filter_by_participant_protocol_and_conditions(filled):
 
 def test_verify_passes_then_reports_modified_missing_and_unreadable_files(filled, tmp_path):
     arch, session, a, b = filled
+    assert {(p.trial_id, p.kind) for p in arch.verify(session.id)} == {(t.id, "unscored") for t in (a, b)
+                                                                          if t.status == "complete"} != set()
+    for trial in (a, b):
+        arch.set_scores(trial.id, {"pairs": []})
     assert arch.verify() == [] and arch.verify(session.id) == []
     path_a, path_b = arch.trial_path(a), arch.trial_path(b)
     data = bytearray(path_a.read_bytes())
@@ -179,6 +183,10 @@ def test_cli_round_trip(tmp_path, capsys, monkeypatch):
     assert [s["id"] for s in listed] == [session_id] and listed[0]["trials"] == 1
     assert main(["sessions", "show", session_id]) == 0
     assert "t1  complete" in capsys.readouterr().out
+    assert main(["sessions", "verify"]) == 1  # added but never scored
+    assert capsys.readouterr().out.splitlines()[0].startswith("unscored: ")
+    with Archive(tmp_path / "rec") as arch:
+        arch.set_scores(f"{session_id}/t1", {"pairs": []})
     assert main(["sessions", "verify"]) == 0
     capsys.readouterr()
     trial_path = next((tmp_path / "rec").rglob("t1.mcap"))

@@ -72,6 +72,8 @@ def record_free_running(device_set: DeviceSet, run: FreeRunning,
     """Record until the duration, a failure, Ctrl-C or SIGTERM; returns the summary and the interruption (or None)."""
     limits = Limits.of_profile(device_set.profile, device_set.profile.robot_base.min_clearance_m)
     envelope = check_free_running(run, limits)
+    if run.output.exists():
+        raise RigError(f"{run.output}: exists; a recording is never overwritten: give another -o")
     device_set.check_present()
     session = RecordingSession(device_set, SessionConfig(
         output=run.output, conditions=run.conditions(), trial_metadata={"protocol": "free-running"},

@@ -163,6 +163,8 @@ def check_destination(path: Path, expected_bytes: float, reserve_bytes: int) -> 
     folder = path.parent
     if path.is_dir():
         raise RigError(f"{path}: is a folder; give the .mcap file to write")
+    if path.exists():
+        raise RigError(f"{path}: exists; a recording is never overwritten: give another -o")
     existing = next((p for p in [folder, *folder.parents] if p.exists()), None)
     if existing is not None and not existing.is_dir():
         raise RigError(f"{folder}: cannot create the recording folder: {existing} is a file")
@@ -245,7 +247,9 @@ class Recorder:
         expected = self.config.expected_bytes_per_s * (self.expected_duration_s or 0.0)
         check_destination(self.path, expected, self.config.reserve_bytes)
         try:
-            self._stream_file = open(self.path, "wb")
+            self._stream_file = open(self.path, "xb")  # exclusive: a recording is never written over
+        except FileExistsError:
+            raise RigError(f"{self.path}: exists; a recording is never overwritten: give another -o") from None
         except OSError as exc:
             raise RigError(f"{self.path}: cannot write recording: {exc.strerror or exc}") from None
         try:

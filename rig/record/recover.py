@@ -26,6 +26,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from rig.errors import RigError
+from rig.outputs import atomic_output
 from rig.recording import PROFILE, _open
 
 CLOCK_PREFIX = "/clock/"
@@ -125,18 +126,16 @@ def default_output(path: Path) -> Path:
     return path.with_name(path.stem + ".recovered.mcap")
 
 
-def recover(path: str | Path, output: str | Path | None = None) -> ScanResult:
-    """Copy every complete record of ``path`` into a valid, indexed MCAP at ``output``."""
+def recover(path: str | Path, output: str | Path | None = None, force: bool = False) -> ScanResult:
+    """Copy every complete record of ``path`` into a valid, indexed MCAP at ``output``.
+
+    Written under a temporary name and renamed when complete; an existing output is kept unless ``force``.
+    """
     path = Path(path)
     out = Path(output) if output is not None else default_output(path)
-    if out.resolve() == path.resolve():
-        raise RigError(f"{out}: the output must differ from the input")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        stream = open(out, "wb")
-    except OSError as exc:
-        raise RigError(f"{out}: cannot write: {exc.strerror or exc}") from None
-    with stream:
+    if not path.is_file():
+        raise RigError(f"{path}: no such recording")
+    with atomic_output(out, [path], force) as partial, open(partial, "wb") as stream:
         writer = Writer(stream, chunk_size=1 << 20, compression=CompressionType.ZSTD)
         writer.start(profile=PROFILE, library="lidar-rig recover")
         result = scan(path, sink=writer)
@@ -161,7 +160,7 @@ def _iso(ns: int) -> str:
 def cli_recover(args: Any) -> int:
     path = Path(args.file)
     out = Path(args.output) if args.output else default_output(path)
-    result = recover(path, out)
+    result = recover(path, out, force=args.force)
     state = "was complete (closed properly)" if result.complete else f"was cut off ({result.cut_reason or 'no footer'})"
     print(f"{path}: {state}; wrote {out}")
     print(f"kept {sum(t.count for t in result.topics.values())} messages over {_fmt_span(result.span_ns)}")

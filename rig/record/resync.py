@@ -21,6 +21,7 @@ from mcap.writer import CompressionType, Writer
 
 from rig.clock import resync
 from rig.errors import RigError
+from rig.outputs import atomic_output, check_output
 from rig.record.recover import CLOCK_PREFIX, read_sync_records
 from rig.recording import PROFILE, TOPIC_CALIBRATION, TOPIC_DEPTH, TOPIC_TF
 
@@ -61,12 +62,14 @@ def _epoch_offsets(path: Path) -> dict[str, int]:
     return offsets
 
 
-def resync_file(path: str | Path, output: str | Path | None = None) -> ResyncResult:
-    """Write ``output`` (default ``FILE.resynced.mcap``): ``path`` with device messages re-timed."""
+def resync_file(path: str | Path, output: str | Path | None = None, force: bool = False) -> ResyncResult:
+    """Write ``output`` (default ``FILE.resynced.mcap``): ``path`` with device messages re-timed.
+
+    Written under a temporary name and renamed when complete; an existing output is kept unless ``force``.
+    """
     path = Path(path)
     out = Path(output) if output else path.with_name(path.stem + ".resynced.mcap")
-    if out.resolve() == path.resolve():
-        raise RigError(f"{out}: the output must differ from the input")
+    check_output(out, [path], force)
     try:
         records = read_sync_records(path)
         offsets = _epoch_offsets(path)
@@ -78,7 +81,7 @@ def resync_file(path: str | Path, output: str | Path | None = None) -> ResyncRes
     result = ResyncResult(output=out)
     remapped: dict[str, dict[int, int]] = {d: {} for d in models}
     shifts: dict[str, list[float]] = {d: [] for d in models}
-    with open(path, "rb") as src, open(out, "wb") as dst:
+    with open(path, "rb") as src, atomic_output(out, [path], force) as partial, open(partial, "wb") as dst:
         reader = make_reader(src)
         summary = reader.get_summary()
         if summary is None:
@@ -119,7 +122,7 @@ def resync_file(path: str | Path, output: str | Path | None = None) -> ResyncRes
 
 
 def cli_resync(args) -> int:
-    result = resync_file(args.file, args.output)
+    result = resync_file(args.file, args.output, force=args.force)
     for device, s in sorted(result.shift_ms.items()):
         print(f"{device}: log_time moved by median {s['median']:.3f} ms, at most {s['max']:.3f} ms")
     if result.unmapped:

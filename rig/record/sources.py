@@ -380,6 +380,7 @@ class RobotBaseSource:
         self.loop = loop
         self._tasks: list[asyncio.Task[None]] = []
         self._last_probe_us = -1
+        self._fault_noted: str | None = None
         self.telemetry = 0
 
     def start(self, timeout_s: float = 15.0) -> Any:
@@ -388,11 +389,20 @@ class RobotBaseSource:
         return self.base
 
     def failure(self) -> str | None:
-        """The driver gave up on the base (link lost, base rebooted) or latched a fault: the trial cannot go on."""
+        """The driver gave up on the base (link lost beyond its reconnect budget, base rebooted): the trial cannot go on.
+
+        A latched fault (a missed heartbeat reply, a travel guard) has already stopped the base and is
+        recorded as an event; it ends a trial only through its motion (the next move is refused), so a
+        trial with the base standing still keeps its data.
+        """
         base = self.base
-        if base is None:
-            return None
-        return getattr(base, "loss_reason", None) or base.fault_reason
+        return getattr(base, "loss_reason", None) if base is not None else None
+
+    def _note_fault(self) -> None:
+        reason = self.base.fault_reason if self.base is not None else None
+        if reason is not None and reason != self._fault_noted:
+            self.recorder.event(f"robot base fault: {reason}; the base was stopped", level="error", name="robot_base")
+        self._fault_noted = reason
 
     async def _start(self) -> Any:
         base = await self._make_base()
@@ -437,6 +447,7 @@ class RobotBaseSource:
         pose[2, 3] = sample.position_from_start_m  # the base moves along the optical axis (z)
         device_ns = t.device_time_us * 1000
         self.telemetry += 1
+        self._note_fault()
 
         def write(w: recording.RecordingWriter) -> None:
             w.write_json(TOPIC_ROBOT_TELEMETRY, payload, stamp, device_ns, schema=_TELEMETRY_SCHEMA)
