@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -415,14 +415,24 @@ def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = Pipeli
     return analyzer.result()
 
 
-def frames_from(path: Path) -> tuple[Iterable[DepthFrame], int | None]:
-    """Depth frames of an MCAP recording or a Stray Scanner folder, and their count if known."""
+def frames_from(path: Path) -> tuple[Iterable[DepthFrame], int | None, Callable[[], list[str]]]:
+    """Depth frames of an MCAP recording or a Stray Scanner folder, their count if known, and a function
+    giving, once the frames were read, the notes on frames that could not be (a capture's missing PNGs)."""
     from rig import recording
 
     if path.is_dir():
         from rig.importers.strayscanner import iter_strayscanner_frames, read_capture
 
         capture = read_capture(path)
-        return iter_strayscanner_frames(capture), len(capture.frame_ids)
+
+        def skipped() -> list[str]:
+            if not capture.skipped:
+                return []
+            named = ", ".join(f"{s.frame_id:06d} ({s.reason})" for s in capture.skipped[:20])
+            more = f" and {len(capture.skipped) - 20} more" if len(capture.skipped) > 20 else ""
+            return [f"{len(capture.skipped)} of {len(capture.frame_ids)} frames could not be read and were "
+                    f"left out: {named}{more}"]
+
+        return iter_strayscanner_frames(capture), len(capture.frame_ids), skipped
     info = recording.read_info(path)
-    return recording.iter_depth_frames(path), info.topics.get(recording.TOPIC_DEPTH)
+    return recording.iter_depth_frames(path), info.topics.get(recording.TOPIC_DEPTH), list

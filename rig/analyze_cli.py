@@ -77,9 +77,10 @@ def run_analyze(args: argparse.Namespace) -> int:
         raise RigError(f"{path}: no such file or folder")
     config = PipelineConfig(roi=RoiSpec.parse(args.roi), roi_weight=args.roi_weight, signed=not args.eq4_abs,
                             model=args.model, truth_masks=args.truth_masks)
-    frames, count = frames_from(path)
+    frames, count, skipped = frames_from(path)
     with progress_bar(f"analysing {path.name}", count or 0, enabled=not args.json) as advance:
         result = analyze_frames(frames, config, progress=advance)
+    result.warnings[:0] = skipped()
     if result.frames == 0:
         raise RigError(f"{path}: no depth frames")
     if args.outputs:

@@ -248,10 +248,19 @@ def _matches(conditions: dict[str, Any], wanted: dict[str, Any]) -> bool:
 class Archive:
     """The catalog and the files under one root. Cheap to construct; one SQLite connection each."""
 
-    def __init__(self, root: str | Path | None = None) -> None:
+    def __init__(self, root: str | Path | None = None, create: bool = True) -> None:
+        """Open the archive at ``root``; ``create=False`` (commands that only read) refuses a root without a
+        catalog instead of silently making an empty archive where a typo pointed."""
         self.root = Path(root) if root is not None else default_root()
-        self.root.mkdir(parents=True, exist_ok=True)
         self.catalog_path = self.root / CATALOG_NAME
+        if self.root.exists() and not self.root.is_dir():
+            raise RigError(f"{self.root}: is a file, not an archive folder (--root names the folder)")
+        if not create and not self.catalog_path.is_file():
+            raise RigError(f"{self.root}: no archive here (no {CATALOG_NAME}); check --root or $RIG_RECORDINGS")
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RigError(f"{self.root}: cannot make the archive folder ({exc.strerror or exc})") from None
         try:
             self.db = sqlite3.connect(self.catalog_path, timeout=10.0)
             self.db.row_factory = sqlite3.Row
@@ -646,39 +655,46 @@ class Archive:
 # -- CLI: rig sessions … ---------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options and sub-commands of ``rig sessions``."""
-    parser.add_argument("--root", default=None, help=f"archive root (default: ${ENV_ROOT} or ./recordings)")
+    root_help = f"archive root (default: ${ENV_ROOT} or ./recordings)"
+    parser.add_argument("--root", default=None, help=root_help)
+    shared = argparse.ArgumentParser(add_help=False)  # --root also after the sub-command, as everywhere else
+    shared.add_argument("--root", default=argparse.SUPPRESS, help=root_help)
     sub = parser.add_subparsers(dest="sessions_cmd", required=True)
-    ls = sub.add_parser("list", help="sessions, filtered")
+
+    def command(name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        return sub.add_parser(name, parents=[shared], **kwargs)
+
+    ls = command("list", help="sessions, filtered")
     ls.add_argument("--participant")
     ls.add_argument("--protocol")
     ls.add_argument("--condition", action="append", metavar="KEY=VALUE",
                     help="session or trial condition (repeatable; all must match)")
     ls.add_argument("--json", action="store_true")
-    show = sub.add_parser("show", help="one session with its trials")
+    show = command("show", help="one session with its trials")
     show.add_argument("session")
     show.add_argument("--json", action="store_true")
-    verify = sub.add_parser("verify", help="re-read every file and its sha256; non-zero exit on any problem")
+    verify = command("verify", help="re-read every file and its sha256; non-zero exit on any problem")
     verify.add_argument("session", nargs="?")
-    export = sub.add_parser("export", help="a session's files and a JSON manifest into a folder or .zip")
+    export = command("export", help="a session's files and a JSON manifest into a folder or .zip")
     export.add_argument("session")
     export.add_argument("-o", "--output", required=True, help="a folder, or FILE.zip")
     export.add_argument("--force", action="store_true", help="replace an existing export of this session")
-    create = sub.add_parser("create", help="start a session")
+    create = command("create", help="start a session")
     create.add_argument("--participant", required=True, help="pseudonym, e.g. P07")
     create.add_argument("--protocol", required=True)
     create.add_argument("--condition", action="append", metavar="KEY=VALUE")
     create.add_argument("--device", action="append", default=[], help="device used (repeatable)")
     create.add_argument("--notes", default="")
-    add = sub.add_parser("add", help="add a recording to a session (copied into the archive)")
+    add = command("add", help="add a recording to a session (copied into the archive)")
     add.add_argument("session")
     add.add_argument("file")
     add.add_argument("--name", help="trial name (default: the file's stem)")
-    add.add_argument("--status", default="complete", choices=STATUSES)
+    add.add_argument("--status", default="complete", choices=[s for s in STATUSES if s != "recording"])
     add.add_argument("--move", action="store_true", help="move instead of copy")
 
 
 def run_sessions(args: argparse.Namespace) -> int:
-    with Archive(args.root) as archive:
+    with Archive(args.root, create=args.sessions_cmd in ("create", "add")) as archive:
         command = args.sessions_cmd
         if command == "list":
             found = archive.sessions(args.participant, args.protocol, parse_conditions(args.condition))

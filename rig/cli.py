@@ -47,6 +47,7 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     r = isub.add_parser("realsense", help="a RealSense .bag (realsense-viewer recording) -> MCAP")
     r.add_argument("file", help="the .bag file")
     r.add_argument("-o", "--output", help="the .mcap to write (default: FILE with .mcap suffix)")
+    r.add_argument("--force", action="store_true", help="replace an existing output file")
 
     def run(args: argparse.Namespace) -> int:
         from drivers.l515.bag import cli_import_realsense
@@ -60,7 +61,8 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     s.add_argument("-o", "--output", help="the .mcap to write (default: FOLDER.mcap beside the folder)")
     s.add_argument("--min-confidence", type=int, default=1, choices=(0, 1, 2),
                    help="zero depth pixels whose ARKit confidence is below this (default 1; 0 keeps all)")
-    s.add_argument("--participant", help="participant pseudonym recorded in the trial metadata")
+    s.add_argument("--participant", help="participant pseudonym recorded in the trial metadata (e.g. P07; never a name)")
+    s.add_argument("--force", action="store_true", help="replace an existing output file")
 
     def run_strayscanner(args: argparse.Namespace) -> int:
         from rig.importers.strayscanner import cli_import_strayscanner
@@ -81,6 +83,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--span", type=float, default=0.5, help="travel of the back-and-forth motion, m")
     p.add_argument("--breathing-rate", type=float, default=None, help="bpm (default: drawn from the seed)")
     p.add_argument("-o", "--output", required=True, help="the .mcap to write")
+    p.add_argument("--force", action="store_true", help="replace an existing output file")
 
     def run(args: argparse.Namespace) -> int:
         from pathlib import Path
@@ -90,7 +93,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         trial = SimulatedTrial(speed_m_s=args.speed, distance_m=args.distance, duration_s=args.duration,
                                rate_hz=args.rate, people=args.people, sensor=args.sensor, seed=args.seed,
                                span_m=args.span, rate_bpm=args.breathing_rate)
-        out = simulate_to_mcap(trial, Path(args.output))
+        out = simulate_to_mcap(trial, Path(args.output), force=args.force)
         print(f"wrote {out}")
         return 0
 

@@ -7,6 +7,8 @@ the recorder writes, with the simulator's ground truth on its own topics.
 
 from __future__ import annotations
 
+import math
+
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -37,6 +39,18 @@ class SimulatedTrial:
     rate_bpm: float | None = None
 
     def validate(self) -> None:
+        flags = {"speed_m_s": "--speed", "distance_m": "--distance", "duration_s": "--duration", "rate_hz": "--rate",
+                 "span_m": "--span", "rate_bpm": "--breathing-rate"}
+        for name, flag in flags.items():
+            value = getattr(self, name)
+            if value is not None and not math.isfinite(value):
+                raise RigError(f"{flag} {value}: not a finite number")
+        if self.rate_bpm is not None and not 4.0 <= self.rate_bpm <= 40.0:
+            raise RigError(f"--breathing-rate {self.rate_bpm} bpm: outside 4–40 (human resting breathing)")
+        if self.seed < 0:
+            raise RigError(f"--seed {self.seed}: must be ≥ 0")
+        if not 0.0 <= self.span_m <= 1.0:
+            raise RigError(f"--span {self.span_m} m: outside 0–1 (the base's travel)")
         if self.sensor not in SENSORS:
             raise RigError(f"--sensor {self.sensor!r}: expected one of {', '.join(sorted(SENSORS))}")
         if not 0 <= self.speed_m_s <= 0.3:
@@ -80,9 +94,19 @@ def iter_simulated_frames(scene: Scene, sensor: SensorModel, rate_hz: float, dur
         )
 
 
-def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None = None, show_progress: bool = True) -> Path:
-    """Render ``trial`` frame by frame into ``output``; returns the path."""
+def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None = None, show_progress: bool = True,
+                     force: bool = False) -> Path:
+    """Render ``trial`` frame by frame into ``output`` (written under a temporary name, renamed when complete;
+    an existing file is kept unless ``force``); returns the path."""
+    from rig.outputs import atomic_output
+
     trial.validate()
+    with atomic_output(output, force=force) as partial:
+        _render_to(trial, partial, output.name, start_ns, show_progress)
+    return output
+
+
+def _render_to(trial: SimulatedTrial, output: Path, label: str, start_ns: int | None, show_progress: bool) -> None:
     sensor: SensorModel = SENSORS[trial.sensor]
     scene = build_scene(trial)
     start = time.time_ns() if start_ns is None else start_ns
@@ -95,7 +119,7 @@ def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None =
         })
         writer.add_metadata("scene", scene_metadata(scene))
         writer.add_metadata("software", {"lidar_rig": software_version(), "format_version": recording.FORMAT_VERSION})
-        with progress_bar(f"simulating {output.name}", n_frames, enabled=show_progress) as advance:
+        with progress_bar(f"simulating {label}", n_frames, enabled=show_progress) as advance:
             for k in range(n_frames):
                 t = k / trial.rate_hz
                 frame = scene.render(sensor, t)
@@ -110,4 +134,3 @@ def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None =
                 writer.write_depth(sensor.to_raw(frame.depth_m), sensor.depth_unit_m, stamp,
                                    device_time_ns=int(round(camera_clock.device_time(t) * 1e9)), sensor=sensor.name)
                 advance()
-    return output

@@ -205,3 +205,51 @@ def test_a_trial_that_never_wrote_a_byte_is_forgotten_but_one_with_a_file_is_not
         arch.trial_path(kept).write_bytes(b"partial")
         with pytest.raises(RigError, match="never wrote a byte"):
             arch.forget_trial(kept.id)
+
+
+# -- imports ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("make", ["garbage", "empty", "missing", "folder"])
+def test_a_failed_realsense_import_leaves_nothing_behind(tmp_path: Path, capsys, make: str) -> None:
+    bag = tmp_path / "in.bag"
+    if make == "garbage":
+        bag.write_bytes(b"not a bag" * 100)
+    elif make == "empty":
+        bag.write_bytes(b"")
+    elif make == "folder":
+        bag.mkdir()
+    assert cli.main(["import", "realsense", str(bag), "-o", str(tmp_path / "out.mcap")]) == 2
+    _one_line_error(capsys)
+    assert not (tmp_path / "out.mcap").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_an_import_never_overwrites_its_input(tmp_path: Path, capsys) -> None:
+    source = _recording(tmp_path / "a.mcap")
+    before = source.read_bytes()
+    # no -o: the default output (the input with .mcap) is the input itself
+    assert cli.main(["import", "realsense", str(source)]) == 2
+    assert "the output must differ from the input" in _one_line_error(capsys)
+    assert source.read_bytes() == before
+
+
+@pytest.mark.parametrize("who", ["Jane Doe", "jane.doe@example.org"])
+def test_every_way_a_participant_enters_refuses_a_name(tmp_path: Path, capsys, who: str) -> None:
+    assert cli.main(["record", "--sim", "--participant", who, "-o", str(tmp_path / "r.mcap")]) == 2
+    assert "participant" in _one_line_error(capsys)
+    folder = tmp_path / "capture"
+    (folder / "depth").mkdir(parents=True)
+    assert cli.main(["import", "strayscanner", str(folder), "--participant", who, "-o", str(tmp_path / "s.mcap")]) == 2
+    assert "participant" in _one_line_error(capsys)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["capture"]
+
+
+# -- the archive root ---------------------------------------------------------------------------
+def test_reading_commands_never_create_an_archive_where_a_typo_points(tmp_path: Path, capsys) -> None:
+    typo = tmp_path / "recordngs"
+    assert cli.main(["sessions", "list", "--root", str(typo)]) == 2
+    assert f"{typo}: no archive here" in _one_line_error(capsys)
+    assert not typo.exists()
+    afile = tmp_path / "file"
+    afile.write_text("x")
+    assert cli.main(["sessions", "list", "--root", str(afile)]) == 2
+    assert "is a file, not an archive folder" in _one_line_error(capsys)

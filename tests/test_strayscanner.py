@@ -272,11 +272,24 @@ def test_odometry_bad_number(capture_copy: Path, line_index: int, column: int, v
     assert message.startswith(f"{path}: line {line_index + 1}, column '{name}': '{value}' is not a")
 
 
-def test_odometry_frame_without_png_names_both(capture_copy: Path) -> None:
-    png = capture_copy / "depth" / "000007.png"
-    png.unlink()
-    message = _rig_error(capture_copy)
-    assert message == f"{capture_copy / 'odometry.csv'}: line 9: frame 000007 has no {png}"
+def test_a_run_of_missing_frames_and_a_corrupt_png_are_analysed_around_counted_and_named(
+        capture_copy: Path, tmp_path: Path) -> None:
+    """Field captures lose frames: what is there is imported and analysed; the gaps are named."""
+    for frame in (4, 5, 6):
+        (capture_copy / "depth" / f"{frame:06d}.png").unlink()
+    (capture_copy / "depth" / "000009.png").write_bytes(b"\x89PNG truncated")
+    total = len(read_capture(capture_copy).frame_ids)
+    summary = import_strayscanner(capture_copy, tmp_path / "out.mcap", show_progress=False)
+    assert summary.skipped == 4 and summary.frames == total - 4
+    trial = recording.read_info(tmp_path / "out.mcap").metadata["trial"]
+    assert trial["skipped_frames"] == 4
+    assert [s.split(":")[0] for s in trial["skipped"]] == ["000004", "000005", "000006", "000009"]
+    from pipeline.analyze import frames_from
+
+    frames, count, notes = frames_from(capture_copy)
+    assert count == total and sum(1 for _ in frames) == total - 4
+    (note,) = notes()
+    assert note.startswith(f"4 of {total} frames") and "000004" in note and "000009" in note
 
 
 def test_odometry_damaged_quaternion_and_time_order(capture_copy: Path) -> None:

@@ -74,14 +74,22 @@ def iter_bag_frames(path: str | Path, color: bool = False) -> Iterator[L515Depth
         cam.stop()
 
 
-def import_bag(path: str | Path, output: str | Path) -> BagImportSummary:
-    """Convert a .bag's depth stream to the rig's MCAP recording (depth + calibration)."""
+def import_bag(path: str | Path, output: str | Path, force: bool = False) -> BagImportSummary:
+    """Convert a .bag's depth stream to the rig's MCAP recording (depth + calibration).
+
+    The output is checked first (never the input, never an existing file unless ``force``), written
+    under a temporary name and renamed only when complete: a failed import leaves nothing behind.
+    """
+    from rig.outputs import atomic_output, check_output
     from rig.recording import RecordingWriter
 
     path, output = Path(path), Path(output)
+    check_output(output, [path], force)
+    if not path.is_file():
+        raise RigError(f"{path}: no such RealSense .bag file")
     frames = dropped = 0
     first: L515DepthFrame | None = None
-    with RecordingWriter(output) as writer:
+    with atomic_output(output, [path], force) as partial, RecordingWriter(partial) as writer:
         for frame in iter_bag_frames(path):
             if first is None:
                 first = frame
@@ -96,8 +104,8 @@ def import_bag(path: str | Path, output: str | Path) -> BagImportSummary:
             writer.write_depth(frame.depth, frame.depth_unit_m, stamp_ns, stamp_ns, sensor="l515")
             frames += 1
             dropped += frame.dropped_before
-    if first is None:
-        raise RigError(f"{path}: the .bag holds no depth frames")
+        if first is None:
+            raise RigError(f"{path}: the .bag holds no depth frames")
     return BagImportSummary(path, output, frames, dropped, first.intrinsics.width, first.intrinsics.height,
                             first.timestamp_domain)
 
@@ -106,7 +114,7 @@ def cli_import_realsense(args: object) -> int:
     """``rig import realsense FILE.bag -o FILE.mcap``."""
     src = Path(getattr(args, "file"))
     out = Path(getattr(args, "output") or src.with_suffix(".mcap"))
-    summary = import_bag(src, out)
+    summary = import_bag(src, out, force=bool(getattr(args, "force", False)))
     print(f"{summary.source} -> {summary.output}: {summary.frames} depth frames "
           f"{summary.width}x{summary.height} ({summary.dropped} dropped in the recording, "
           f"timestamps {summary.timestamp_domain})")

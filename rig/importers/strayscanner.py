@@ -385,11 +385,12 @@ def read_capture(folder: str | Path, color_size: tuple[int, int] = COLOR_SIZE) -
 
 
 def _check_frames_have_depth(odometry: _Odometry, pngs: set[int], odometry_path: Path, depth_dir: Path) -> None:
-    """Every pose needs its depth PNG (error); PNGs without a pose have no time and are dropped (warning)."""
-    for frame_id, line_no in zip(odometry.frame_ids, odometry.lines):
-        if frame_id not in pngs:
-            raise RigError(f"{odometry_path}: line {line_no}: frame {frame_id:06d} has no "
-                           f"{depth_dir / f'{frame_id:06d}.png'}")
+    """Poses without a depth PNG are skipped when the frames are read (field captures lose frames; they are
+    counted and named then); PNGs without a pose have no time and are dropped (warning)."""
+    lost = [frame_id for frame_id in odometry.frame_ids if frame_id not in pngs]
+    if lost:
+        log.warning("%s: %d frame(s) of odometry.csv have no depth PNG (first %06d.png); they are skipped",
+                    depth_dir, len(lost), lost[0])
     unlisted = pngs - set(odometry.frame_ids)
     if unlisted:
         log.warning("%s: %d depth PNG(s) not in odometry.csv (first %06d) are left out: they have no timestamp",
@@ -525,6 +526,7 @@ def _trial_metadata(capture: StrayCapture, written: _Written, min_confidence: in
     trial: dict[str, Any] = {
         "protocol": "import", "source": "strayscanner", "sensor": SENSOR_NAME, "folder": capture.folder.resolve().name,
         "frames": written.frames, "skipped_frames": len(capture.skipped),
+        "skipped": [f"{s.frame_id:06d}: {s.reason}" for s in capture.skipped[:100]],
         "duration_s": (written.last_ns - written.first_ns) / 1e9, "min_confidence": min_confidence,
         "time_base": capture.time_base, "has_poses": capture.poses is not None,
         "pose_convention": "rig world (x right, y down, z forward) = ARKit world turned 180° about x",
@@ -535,28 +537,32 @@ def _trial_metadata(capture: StrayCapture, written: _Written, min_confidence: in
 
 
 def import_strayscanner(folder: str | Path, output: str | Path, participant: str | None = None,
-                        min_confidence: int = 1, show_progress: bool = True) -> ImportSummary:
+                        min_confidence: int = 1, show_progress: bool = True, force: bool = False) -> ImportSummary:
     """Convert a Stray Scanner capture to the rig's MCAP recording (depth, calibration, poses, confidence, IMU).
 
-    Everything that can be checked up front is (folder, CSVs, IMU) before the
-    output is created; a bad PNG found mid-way removes the partial output, so a
-    failed import never leaves a plausible-looking recording behind.
+    Everything that can be checked up front is (folder, CSVs, IMU, the participant's pseudonym, the
+    output) before the output is created; it is written under a temporary name and renamed when
+    complete, so a failed import never leaves a plausible-looking recording behind. Missing or
+    corrupt PNGs are skipped, counted and named (``trial.skipped`` metadata).
     """
+    from rig.archive import validate_pseudonym
+    from rig.outputs import atomic_output, check_output
+
     _check_min_confidence(min_confidence)
+    if participant is not None:
+        validate_pseudonym(participant)
+    output = Path(output)
+    check_output(output, [folder], force)
     capture = read_capture(folder)
     imu = read_imu(capture)
-    output = Path(output)
-    try:
-        with recording.RecordingWriter(output) as writer:
+    with atomic_output(output, [folder], force) as partial:
+        with recording.RecordingWriter(partial) as writer:
             written = _write_streams(writer, capture, imu, min_confidence, show_progress)
             if written.frames == 0:
                 raise RigError(f"{capture.folder}: every depth frame was unreadable ({len(capture.skipped)} skipped)")
             writer.add_metadata("trial", _trial_metadata(capture, written, min_confidence, participant))
             writer.add_metadata("software", {"lidar_rig": software_version(),
                                              "format_version": recording.FORMAT_VERSION})
-    except (RigError, KeyboardInterrupt):
-        output.unlink(missing_ok=True)
-        raise
     return ImportSummary(capture.folder, output, written.frames, len(capture.skipped), *capture.depth_size,
                          (written.last_ns - written.first_ns) / 1e9, len(imu.stamps_ns), capture.poses is not None,
                          capture.has_confidence)
@@ -566,7 +572,8 @@ def cli_import_strayscanner(args: Any) -> int:
     """``rig import strayscanner DIR -o FILE.mcap [--min-confidence N] [--participant ID]``."""
     folder = Path(args.folder)
     output = Path(args.output) if args.output else folder.resolve().parent / f"{folder.resolve().name}.mcap"
-    s = import_strayscanner(folder, output, participant=args.participant, min_confidence=args.min_confidence)
+    s = import_strayscanner(folder, output, participant=args.participant, min_confidence=args.min_confidence,
+                            force=args.force)
     print(f"{s.source} -> {s.output}: {s.frames} depth frames {s.width}x{s.height} over {s.duration_s:.2f} s "
           f"({s.skipped} skipped), {s.imu_samples} IMU samples, poses {'yes' if s.has_poses else 'no'}, "
           f"confidence {'yes' if s.has_confidence else 'no'}")

@@ -55,6 +55,8 @@ class FreeRunning:
 def check_free_running(run: FreeRunning, limits: Limits) -> tuple[float, float]:
     """The plan checks a protocol trial gets (speed, travel, clearance, range); the driver's travel envelope."""
     validate_pseudonym(run.participant)
+    if run.seed < 0:
+        raise RigError(f"--seed {run.seed}: must be ≥ 0")
     if run.duration_s is not None and not (run.duration_s > 0 and run.duration_s < float("inf")):
         raise RigError(f"--duration {run.duration_s}: must be a finite number of seconds > 0")
     motion = run.motion()
