@@ -14,6 +14,7 @@ from drivers.sim.scene import scene_for_trial
 from drivers.x4m05 import messages as msg
 from drivers.x4m05.driver import DriverState, X4M05, X4M05Config
 from drivers.x4m05.emulator import X4M05Emulator
+from rig.clock.samples import ProbeSample, probe_offset_s, probe_round_trip_s
 from rig.errors import RigError
 
 FPS = 34  # fastest X4 rate keeps the real-time tests short
@@ -100,11 +101,13 @@ def test_frames_carry_device_time_counter_range_and_baseband(radar: X4M05, emula
 
 def test_time_probe_estimates_the_device_clock_offset(radar: X4M05, emulator: X4M05Emulator) -> None:
     probes = [radar.time_probe() for _ in range(10)]
-    best = min(probes, key=lambda p: p.round_trip_s)
-    assert 0 < best.round_trip_s < 0.05 and best.t1 <= best.t2
-    host_mid = (best.t0 + best.t3) / 2
+    assert all(isinstance(p, ProbeSample) for p in probes)
+    best = min(probes, key=probe_round_trip_s)
+    round_trip = probe_round_trip_s(best)
+    assert 0 < round_trip < 0.05 and best.device_receive_s <= best.device_send_s
+    host_mid = (best.host_send_s + best.host_receive_s) / 2
     expected = emulator.clock.device_time(host_mid - emulator._t_origin) - host_mid
-    assert abs(best.offset_s - expected) < best.round_trip_s / 2 + 1e-3
+    assert abs(probe_offset_s(best) - expected) < round_trip / 2 + 1e-3
 
 
 def test_bit_flips_and_dropped_bytes_are_counted_and_streaming_continues(radar: X4M05, emulator: X4M05Emulator) -> None:
@@ -192,5 +195,25 @@ def test_real_device_streams_frames() -> None:
         radar.start_streaming()
         frames = [radar.read_frame(1.0) for _ in range(34)]
         assert np.all(np.diff([f.device_time_s for f in frames]) > 0)
-        probe = radar.time_probe()
-        assert probe.round_trip_s < 0.05
+        assert probe_round_trip_s(radar.time_probe()) < 0.05
+
+
+def test_find_port_picks_the_board_by_usb_serial_number(monkeypatch: pytest.MonkeyPatch) -> None:
+    from serial.tools.list_ports_common import ListPortInfo
+
+    from drivers.x4m05 import driver
+
+    def board(device: str, serial_number: str | None, vid: int = driver.ESP32S3_USB_VID) -> ListPortInfo:
+        info = ListPortInfo(device, skip_link_detection=True)
+        info.vid, info.pid, info.serial_number = vid, driver.ESP32S3_USB_PID, serial_number
+        return info
+
+    ports = [board("/dev/ttyUSB0", "AA", vid=0x10C4), board("/dev/ttyACM0", "F4:12:FA:01"),
+             board("/dev/ttyACM1", "F4:12:FA:02")]
+    monkeypatch.setattr(driver.serial.tools.list_ports, "comports", lambda: ports)
+    assert driver.find_port() == "/dev/ttyACM0"
+    assert driver.find_port(serial_number="F4:12:FA:02") == "/dev/ttyACM1"
+    with pytest.raises(RigError, match=r"serial number 'AA'; found /dev/ttyACM0 \(serial F4:12:FA:01\)"):
+        driver.find_port(serial_number="AA")  # the CP210x has it, but not the ESP32-S3 id
+    with pytest.raises(RigError, match="serial number 'nope'"):
+        X4M05(X4M05Config(usb_serial="nope")).open()

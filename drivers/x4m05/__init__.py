@@ -4,6 +4,6 @@
 pty, ``PROTOCOL.md`` the wire format both follow.
 """
 
-from drivers.x4m05.driver import DriverEvent, DriverState, TimeProbe, X4Frame, X4M05, X4M05Config
+from drivers.x4m05.driver import DriverEvent, DriverState, X4Frame, X4M05, X4M05Config
 
-__all__ = ["DriverEvent", "DriverState", "TimeProbe", "X4Frame", "X4M05", "X4M05Config"]
+__all__ = ["DriverEvent", "DriverState", "X4Frame", "X4M05", "X4M05Config"]

@@ -17,7 +17,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import NamedTuple
 
 import numpy as np
 import serial
@@ -25,6 +24,7 @@ import serial.tools.list_ports
 
 from drivers.x4m05 import framing
 from drivers.x4m05 import messages as msg
+from rig.clock.samples import ProbeSample
 from rig.errors import RigError
 
 log = logging.getLogger(__name__)
@@ -34,12 +34,23 @@ ESP32S3_USB_PID = 0x1001
 """Espressif's VID and the ESP32-S3 native USB-Serial/JTAG PID."""
 
 
-def find_port(vid: int = ESP32S3_USB_VID, pid: int = ESP32S3_USB_PID) -> str:
-    """The device path of the first serial port with this USB VID:PID."""
-    for port in serial.tools.list_ports.comports():
-        if port.vid == vid and port.pid == pid:
+def find_port(vid: int = ESP32S3_USB_VID, pid: int = ESP32S3_USB_PID, serial_number: str | None = None) -> str:
+    """The device path of the first serial port with this USB VID:PID (and USB serial number, if given).
+
+    The serial number tells several identical ESP32-S3 boards apart (the lab
+    profile names its board by it); with none given the first match wins.
+    """
+    matches = [p for p in serial.tools.list_ports.comports() if p.vid == vid and p.pid == pid]
+    if serial_number is None and matches:
+        return matches[0].device
+    for port in matches:
+        if port.serial_number == serial_number:
             return port.device
-    raise RigError(f"X4M05: no serial port with USB id {vid:04X}:{pid:04X} (is the ESP32-S3 plugged in?)")
+    usb_id = f"{vid:04X}:{pid:04X}"
+    if not matches:
+        raise RigError(f"X4M05: no serial port with USB id {usb_id} (is the ESP32-S3 plugged in?)")
+    seen = ", ".join(f"{p.device} (serial {p.serial_number or '?'})" for p in matches)
+    raise RigError(f"X4M05: no {usb_id} port with USB serial number {serial_number!r}; found {seen}")
 
 
 class DriverState(str, Enum):
@@ -58,9 +69,11 @@ class X4M05Config:
     """How to reach the device and how patient to be with it."""
 
     port: str | None = None
-    """Device path; None finds the ESP32-S3 by ``usb_vid``/``usb_pid``."""
+    """Device path; None finds the ESP32-S3 by ``usb_vid``/``usb_pid`` (and ``usb_serial``)."""
     usb_vid: int = ESP32S3_USB_VID
     usb_pid: int = ESP32S3_USB_PID
+    usb_serial: str | None = None
+    """USB serial number of the board to use when several ESP32-S3s are plugged in."""
     baudrate: int = 921_600
     """Ignored by USB CDC (and the pty); used if the ESP32 is behind a UART bridge."""
     command_timeout_s: float = 1.0
@@ -115,28 +128,6 @@ class DriverEvent:
     detail: str = ""
 
 
-class TimeProbe(NamedTuple):
-    """One NTP-style exchange: host send, device receive, device transmit, host receive (s)."""
-
-    t0: float
-    """host ``monotonic`` at send"""
-    t1: float
-    """device clock at reception"""
-    t2: float
-    """device clock at transmission"""
-    t3: float
-    """host ``monotonic`` at receipt"""
-
-    @property
-    def offset_s(self) -> float:
-        """device − host clock offset, assuming symmetric delays."""
-        return ((self.t1 - self.t0) + (self.t2 - self.t3)) / 2.0
-
-    @property
-    def round_trip_s(self) -> float:
-        return (self.t3 - self.t0) - (self.t2 - self.t1)
-
-
 class X4M05:
     """The radar: open, configure, stream, sync clocks, close."""
 
@@ -172,7 +163,7 @@ class X4M05:
 
     def open(self) -> X4M05:
         """Open the port and start the reader thread."""
-        self.port = self.config.port or find_port(self.config.usb_vid, self.config.usb_pid)
+        self.port = self.config.port or find_port(self.config.usb_vid, self.config.usb_pid, self.config.usb_serial)
         try:
             self._serial = serial.Serial(
                 self.port, self.config.baudrate, timeout=self.config.read_poll_s, write_timeout=1.0
@@ -250,8 +241,12 @@ class X4M05:
         if self.state != DriverState.DISCONNECTED:
             self.state = DriverState.IDLE
 
-    def time_probe(self) -> TimeProbe:
-        """One clock-sync exchange (t0, t1, t2, t3) in seconds; see :class:`TimeProbe`."""
+    def time_probe(self) -> ProbeSample:
+        """One clock-sync exchange in seconds: host send t0, device receive t1 and send t2, host receive t3.
+
+        Returned as the clock module's own sample, so the NTP arithmetic
+        (``probe_offset_s``, ``probe_round_trip_s``) lives in one place.
+        """
         self._time_sequence = (self._time_sequence + 1) & 0xFFFFFFFF
         sequence = self._time_sequence
         t0_ns = time.monotonic_ns()
@@ -259,7 +254,7 @@ class X4M05:
         t3_ns = time.monotonic_ns()
         if reply.sequence != sequence:
             raise RigError(f"X4M05 {self.port}: time reply #{reply.sequence} answers a different request (#{sequence})")
-        return TimeProbe(t0_ns / 1e9, reply.receive_us / 1e6, reply.transmit_us / 1e6, t3_ns / 1e9)
+        return ProbeSample(t0_ns / 1e9, reply.receive_us / 1e6, reply.transmit_us / 1e6, t3_ns / 1e9)
 
     def _request(self, payload: bytes, expected: type, what: str):  # -> expected
         """Send one command and wait for its reply; errors and timeouts become RigError."""

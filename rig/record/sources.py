@@ -264,8 +264,7 @@ class X4M05Source(_ThreadedSource):
         for _ in range(self.config.probes_per_burst):
             if self._stop.is_set():
                 return
-            probe = self.driver.time_probe()
-            self.clock.add(ProbeSample(probe.t0, probe.t1, probe.t2, probe.t3))
+            self.clock.add(self.driver.time_probe())
             self._stop.wait(self.config.probe_spacing_s)
 
     def _run_probes(self) -> None:
