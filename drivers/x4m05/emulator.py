@@ -22,7 +22,7 @@ import struct
 import threading
 import time
 import tty
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +38,25 @@ PULSE_SIGMA_M = 0.05
 """Range spread (Gaussian σ) of the X4 pulse envelope: ~1.5 GHz bandwidth ≈ 0.1 m resolution."""
 TX_BUFFER_LIMIT = 64 * 1024
 """Bytes the emulated USB CDC TX buffer holds before frames are dropped (host not reading)."""
+SLOW_REPLY_S = 0.15
+"""Reply delay of the ``slow_area`` defect: past the 100 ms deadline, well inside the host's 1 s timeout."""
+
+DEFECTS: dict[str, str] = {
+    "frame_crc": "every 7th baseband frame goes out with a wrong CRC byte",
+    "fps_off": "frames come 3 % faster than the rate the fps ACK reports",
+    "unknown_silent": "no reply at all to an unknown message code",
+    "clock_backwards": "every 4th time reply is stamped 1 s behind the clock (t1, t2 jump back)",
+    "slow_area": f"the frame-area ACK leaves {SLOW_REPLY_S * 1e3:.0f} ms after the command (deadline 100 ms)",
+    "area_error_code": "a bad frame area is answered COMMAND_FAILED instead of INVALID_PARAMETER",
+    "counter_skip": "the frame counter skips a value every 10 frames",
+    "rx_limit_256": "commands longer than 256 bytes are dropped unanswered (§2 allows 4096)",
+    "fps_round_half_even": "F/fps ties round to even (32 fps → 32 ticks → 32.5 Hz) instead of up",
+    "bin_rounded": "the frame area is snapped to 0.0514 m bins instead of c/(2·2.916 GHz)",
+    "max_area_refused": "the widest area, 188 bins, is refused (only 187 accepted)",
+    "frame_after_stop": "one more baseband frame follows the ACK of STOP",
+}
+"""Firmware bugs the emulator can be built with (``defects=``), each breaking one clause of PROTOCOL.md,
+so that ``rig check x4m05`` can be shown to catch it."""
 
 
 @dataclass(frozen=True)
@@ -187,8 +206,18 @@ class X4M05Emulator:
         delay: Any = None,
         synthesis: RadarSynthesisConfig | None = None,
         true_time: Callable[[], float] | None = None,
+        defects: Iterable[str] = (),
+        boot_s: float = 0.0,
     ) -> None:
         from drivers.sim.clock import DeviceClock, TransportDelay
+
+        self.defects = frozenset(defects)
+        unknown = sorted(self.defects - DEFECTS.keys())
+        if unknown:
+            raise ValueError(f"X4M05 emulator: unknown defect(s) {', '.join(unknown)}; known: {', '.join(DEFECTS)}")
+        self.boot_s = float(boot_s)
+        """Seconds from :meth:`start` until the X4 is initialised: PONG says NOT_READY and X4
+        commands get BUSY until then (PROTOCOL.md §4.7)."""
 
         self.scene = scene
         if radar_position is None:
@@ -204,7 +233,7 @@ class X4M05Emulator:
         self.on_truth: Callable[[FrameTruth], None] | None = None
         self.state = _FirmwareState()
         self._faults = _Faults()
-        self._parser = framing.FrameParser(max_payload=256)
+        self._parser = framing.FrameParser(max_payload=256 if "rx_limit_256" in self.defects else framing.DEFAULT_MAX_PAYLOAD)
         self._lock = threading.Lock()
         self._tx_pending = bytearray()
         self._raw_queue: list[bytes] = []
@@ -217,13 +246,15 @@ class X4M05Emulator:
         self.port = os.ttyname(self._slave_fd)
         """The path the host opens, like /dev/ttyACM0."""
         self.frames_dropped_tx_full = 0
+        self._ready = False
+        self._time_replies = 0
 
     # --- lifecycle --------------------------------------------------------------------
 
     def start(self) -> X4M05Emulator:
-        """Boot the firmware thread; it announces XTS_SPRS_READY like the XEP does."""
+        """Boot the firmware thread; it announces XTS_SPRS_READY like the XEP does once the X4 is up."""
         self._t_origin = time.monotonic()
-        self._queue_message(msg.encode_system_status(msg.SystemCode.READY))
+        self._check_ready()
         self._thread = threading.Thread(target=self._run, name="x4m05-emulator", daemon=True)
         self._thread.start()
         return self
@@ -299,8 +330,15 @@ class X4M05Emulator:
         except OSError as exc:  # pty closed under us
             log.debug("emulator stopped: %s", exc)
 
+    def _check_ready(self) -> None:
+        """Finish the (emulated) X4 initialisation once ``boot_s`` has passed: send READY once."""
+        if not self._ready and self.true_time() >= self.boot_s:
+            self._ready = True
+            self._queue_message(msg.encode_system_status(msg.SystemCode.READY))
+
     def _service_once(self) -> None:
         """Wait for a command or the next frame time, then handle whichever came."""
+        self._check_ready()
         timeout = self._seconds_to_next_frame()
         want_write = [self._master_fd] if self._tx_pending or self._raw_queue else []
         readable, writable, _ = select.select([self._master_fd], want_write, [], min(max(timeout, 0.0), 0.05))
@@ -310,7 +348,7 @@ class X4M05Emulator:
         if self._tx_pending:
             self._flush()
         if self.state.running and self._seconds_to_next_frame() <= 0:
-            self._emit_frame()
+            self._emit_frame(self._next_frame_true_t())
 
     def _handle_input(self, data: bytes) -> None:
         if not data:
@@ -319,22 +357,29 @@ class X4M05Emulator:
             self._handle_command(payload)
 
     def _handle_command(self, payload: bytes) -> None:
-        """Dispatch one host command; every command gets exactly one reply."""
+        """Dispatch one host command; every command gets exactly one reply (PROTOCOL.md §4.8 order)."""
         receive_t = self.true_time()
         code = payload[0]
+        was_running = self.state.running
         if code == msg.Command.PING:
             reply = self._on_ping(payload)
         elif code == msg.Command.DIR_COMMAND:
             reply = self._on_dir_command(payload)
+        elif code == msg.Command.TIME_REQUEST:
+            reply = self._on_time_request(payload, receive_t)
+        elif code in (msg.Command.X4DRIVER, msg.Command.MOD_SETMODE) and not self._ready:
+            reply = msg.encode_error(msg.ErrorCode.BUSY)  # the X4 is still being initialised
         elif code == msg.Command.X4DRIVER:
             reply = self._on_x4driver(payload)
         elif code == msg.Command.MOD_SETMODE:
             reply = self._on_set_mode(payload)
-        elif code == msg.Command.TIME_REQUEST:
-            reply = self._on_time_request(payload, receive_t)
+        elif "unknown_silent" in self.defects:
+            return
         else:
             reply = msg.encode_error(msg.ErrorCode.NOT_RECOGNIZED)
         self._queue_message(reply)
+        if was_running and not self.state.running and "frame_after_stop" in self.defects:
+            self._emit_frame(self.true_time())  # one frame too many after the STOP's ACK
 
     def _on_ping(self, payload: bytes) -> bytes:
         if len(payload) != 5:
@@ -342,21 +387,26 @@ class X4M05Emulator:
         (value,) = struct.unpack_from("<I", payload, 1)
         if value != msg.PING_VALUE:
             return msg.encode_error(msg.ErrorCode.INVALID_PARAMETER)
-        return msg.encode_pong(msg.PONG_READY)
+        return msg.encode_pong(msg.PONG_READY if self._ready else msg.PONG_NOT_READY)
 
     def _on_dir_command(self, payload: bytes) -> bytes:
-        if len(payload) != 3:
+        if len(payload) < 3:
             return msg.encode_error(msg.ErrorCode.INVALID_LENGTH)
         if payload[1] != msg.DIR_GET_SYSTEM_INFO or payload[2] != msg.INFO_FIRMWARE_VERSION:
             return msg.encode_error(msg.ErrorCode.NOT_RECOGNIZED)
+        if len(payload) != 3:
+            return msg.encode_error(msg.ErrorCode.INVALID_LENGTH)
         return msg.encode_string_reply(msg.INFO_FIRMWARE_VERSION, FIRMWARE_VERSION)
 
     def _on_x4driver(self, payload: bytes) -> bytes:
+        """NOT_RECOGNIZED, then INVALID_LENGTH, then NOT_STOPPED, then INVALID_PARAMETER (§4.8)."""
         if len(payload) < 6:
             return msg.encode_error(msg.ErrorCode.INVALID_LENGTH)
         action, (parameter,) = payload[1], struct.unpack_from("<I", payload, 2)
         if action != msg.X4DriverAction.SET or parameter not in (msg.X4Parameter.FPS, msg.X4Parameter.FRAME_AREA):
             return msg.encode_error(msg.ErrorCode.NOT_RECOGNIZED)
+        if len(payload) != (10 if parameter == msg.X4Parameter.FPS else 14):
+            return msg.encode_error(msg.ErrorCode.INVALID_LENGTH)
         if self.state.running:
             return msg.encode_error(msg.ErrorCode.NOT_STOPPED)
         if parameter == msg.X4Parameter.FPS:
@@ -364,25 +414,27 @@ class X4M05Emulator:
         return self._set_frame_area(payload)
 
     def _set_fps(self, payload: bytes) -> bytes:
-        if len(payload) != 10:
-            return msg.encode_error(msg.ErrorCode.INVALID_LENGTH)
         (fps,) = struct.unpack_from("<f", payload, 6)
         if not np.isfinite(fps) or fps != int(fps) or not msg.FPS_MIN <= fps <= msg.FPS_MAX:
             return msg.encode_error(msg.ErrorCode.INVALID_PARAMETER)
         self.state.fps_requested = int(fps)
-        self.state.fps_actual = msg.actual_frame_rate(int(fps))
+        if "fps_round_half_even" in self.defects:
+            self.state.fps_actual = msg.FRAME_TIMER_HZ / round(msg.FRAME_TIMER_HZ / int(fps))
+        else:
+            self.state.fps_actual = msg.actual_frame_rate(int(fps))
         return msg.encode_ack(msg.X4Parameter.FPS, (self.state.fps_actual,))
 
     def _set_frame_area(self, payload: bytes) -> bytes:
-        if len(payload) != 14:
-            return msg.encode_error(msg.ErrorCode.INVALID_LENGTH)
         start, end = struct.unpack_from("<ff", payload, 6)
+        bad = msg.ErrorCode.COMMAND_FAILED if "area_error_code" in self.defects else msg.ErrorCode.INVALID_PARAMETER
         if not (np.isfinite(start) and np.isfinite(end)) or start < 0 or end <= start:
-            return msg.encode_error(msg.ErrorCode.INVALID_PARAMETER)
-        area = msg.quantise_frame_area(start, end)
-        if area[2] > msg.MAX_BINS:
-            return msg.encode_error(msg.ErrorCode.INVALID_PARAMETER)
+            return msg.encode_error(bad)
+        area = msg.quantise_frame_area(start, end, 0.0514 if "bin_rounded" in self.defects else msg.BIN_LENGTH_M)
+        if area[2] > (msg.MAX_BINS - 1 if "max_area_refused" in self.defects else msg.MAX_BINS):
+            return msg.encode_error(bad)
         self.state.area = area
+        if "slow_area" in self.defects:
+            time.sleep(SLOW_REPLY_S)
         return msg.encode_ack(msg.X4Parameter.FRAME_AREA, area[:2], area[2])
 
     def _on_set_mode(self, payload: bytes) -> bytes:
@@ -404,15 +456,20 @@ class X4M05Emulator:
         if len(payload) != 5:
             return msg.encode_error(msg.ErrorCode.INVALID_LENGTH)
         (sequence,) = struct.unpack_from("<I", payload, 1)
+        self._time_replies += 1
+        back_us = 1_000_000 if "clock_backwards" in self.defects and self._time_replies % 4 == 0 else 0
         # t2 is stamped as late as possible: right before the reply is handed to USB.
-        return msg.encode_time_reply(sequence, self.device_us(receive_t), self.device_us(self.true_time()))
+        return msg.encode_time_reply(
+            sequence, self.device_us(receive_t) - back_us, self.device_us(self.true_time()) - back_us
+        )
 
     # --- frames -----------------------------------------------------------------------
 
     def _next_frame_true_t(self) -> float:
         """True time of the next frame: frame periods tick on the device clock."""
         s = self.state
-        device_t = s.run_start_device_t + (s.frames_since_start + 1) / s.fps_actual
+        rate = s.fps_actual * (1.03 if "fps_off" in self.defects else 1.0)
+        device_t = s.run_start_device_t + (s.frames_since_start + 1) / rate
         return float(self.clock.true_time(device_t, after_true_s=max(self.true_time() - 1.0, 0.0)))
 
     def _seconds_to_next_frame(self) -> float:
@@ -420,13 +477,13 @@ class X4M05Emulator:
             return 0.05
         return self._next_frame_true_t() - self.true_time()
 
-    def _emit_frame(self) -> None:
-        """Synthesise the frame due now, stamp it on the device clock and send it."""
+    def _emit_frame(self, true_t: float) -> None:
+        """Synthesise the frame due at ``true_t``, stamp it on the device clock and send it."""
         s = self.state
-        true_t = self._next_frame_true_t()
         device_t = float(self.clock.device_time(true_t))
         s.frames_since_start += 1
-        s.frame_counter = (s.frame_counter + 1) & 0xFFFFFFFF
+        skip = 1 if "counter_skip" in self.defects and s.frames_since_start % 10 == 0 else 0
+        s.frame_counter = (s.frame_counter + 1 + skip) & 0xFFFFFFFF
         start_m, _, bins = s.area
         range_m = start_m + msg.BIN_LENGTH_M * np.arange(bins)
         targets = person_targets(self.scene.people, true_t, self.radar_position, self.synthesis) if self.scene else []
@@ -439,7 +496,13 @@ class X4M05Emulator:
             iq=synthesize_frame(range_m, targets, self.synthesis, self._rng),
             timestamp_us=int(round(device_t * 1e6)),
         )
-        sent = self._send_frame(framing.encode(msg.encode_baseband_frame(frame)), true_t)
+        payload = msg.encode_baseband_frame(frame)
+        if "frame_crc" in self.defects and s.frames_since_start % 7 == 0:
+            wire = bytes((framing.START,)) + framing._escape(payload + bytes((framing.checksum(payload) ^ 0x01,)))
+            wire += bytes((framing.END,))
+        else:
+            wire = framing.encode(payload)
+        sent = self._send_frame(wire, true_t)
         record = FrameTruth(s.frame_counter, true_t, device_t, sent)
         self.truth.append(record)
         if self.on_truth is not None:

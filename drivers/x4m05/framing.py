@@ -23,7 +23,8 @@ ESC = 0x7F
 FLAGS = frozenset((START, END, ESC))
 
 DEFAULT_MAX_PAYLOAD = 4096
-"""Largest payload accepted; an X4 frame of 188 bins is 1 541 bytes."""
+"""Largest payload accepted, counted unescaped, message code included, CRC byte not (PROTOCOL.md §2);
+an X4 frame of 188 bins is 1 541 bytes."""
 
 
 def checksum(payload: bytes) -> int:

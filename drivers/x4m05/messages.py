@@ -105,28 +105,45 @@ DECIMATION = 8
 BASEBAND_HZ = SAMPLER_HZ / DECIMATION
 """Baseband bin rate (2.916 GHz), the 'sampling frequency' field of a frame."""
 BIN_LENGTH_M = SPEED_OF_LIGHT_M_S / (2 * BASEBAND_HZ)
-"""Range covered by one baseband bin (≈ 0.0514 m)."""
+"""Range covered by one baseband bin: c / (2 · 2.916 GHz) = 0.05140474245541838 m (binary64).
+
+PROTOCOL.md §4.4 gives this exact value because snapping with the rounded
+0.0514 picks a different first bin (start 5.1402 m: bin 99 exact, bin 100 with 0.0514)."""
 MAX_BINS = 188
-"""Bins of a full X4 frame (≈ 9.67 m)."""
+"""Bins of a full X4 frame: 188 · BIN_LENGTH_M = 9.6641 m, so [0, 9.664] m is the widest area."""
 CARRIER_HZ = 7.29e9
 """TX centre frequency of the X4 low band (8.748 GHz is the high band)."""
 FPS_MIN, FPS_MAX = 1, 34
 FRAME_TIMER_HZ = 1040.0
 """Clock of the emulated X4 frame timer (PROTOCOL.md §4.3): a period is an integer
 number of its ticks, so 17 fps becomes 1040/61 = 17.049 fps."""
+FPS_TOLERANCE = 0.02
+"""The acknowledged rate is within 2 % of the request (PROTOCOL.md §4.3)."""
 
 
-def actual_frame_rate(requested_fps: int) -> float:
-    """The rate the X4 frame timer really runs at for an integer request."""
-    ticks = round(FRAME_TIMER_HZ / requested_fps)
-    return FRAME_TIMER_HZ / ticks
+def timer_ticks(requested_fps: int, timer_hz: int = int(FRAME_TIMER_HZ)) -> int:
+    """Whole timer ticks per frame: F/fps rounded half up, in integers (PROTOCOL.md §4.3).
+
+    Integer arithmetic because the one tie in 1…34 fps (1040/32 = 32.5) rounds
+    differently under C's ``lround`` and Python's ``round``; the spec fixes it up.
+    """
+    return (2 * timer_hz + requested_fps) // (2 * requested_fps)
 
 
-def quantise_frame_area(start_m: float, end_m: float) -> tuple[float, float, int]:
-    """Snap a requested range window to whole bins: (start, end, bins)."""
-    first = max(0, int(np.floor(start_m / BIN_LENGTH_M)))
-    bins = int(np.ceil((end_m - first * BIN_LENGTH_M) / BIN_LENGTH_M))
-    return first * BIN_LENGTH_M, (first + bins) * BIN_LENGTH_M, bins
+def actual_frame_rate(requested_fps: int, timer_hz: int = int(FRAME_TIMER_HZ)) -> float:
+    """The rate the X4 frame timer really runs at for an integer request: F / ticks."""
+    return timer_hz / timer_ticks(requested_fps, timer_hz)
+
+
+def quantise_frame_area(start_m: float, end_m: float, bin_m: float = BIN_LENGTH_M) -> tuple[float, float, int]:
+    """Snap a requested range window to whole bins (PROTOCOL.md §4.4): (applied start, applied end, bins).
+
+    Computed in binary64 from the f32 command values; ``bins`` may exceed
+    :data:`MAX_BINS` (the caller refuses that) but is never negative.
+    """
+    first = max(0, int(np.floor(start_m / bin_m)))
+    bins = max(0, int(np.ceil((end_m - first * bin_m) / bin_m)))
+    return first * bin_m, (first + bins) * bin_m, bins
 
 
 class MessageError(ValueError):
