@@ -17,6 +17,8 @@ from collections.abc import Callable
 
 # name: (help, module, name of its add-arguments function, name of its runner)
 _TABLE: dict[str, tuple[str, str, str, str]] = {
+    "x4m05": ("X4M05 ESP32-S3 firmware against drivers/x4m05/PROTOCOL.md (--port, --usb-serial or --sim)",
+              "rig.check.x4m05", "add_arguments", "check_x4m05"),
 }
 
 
