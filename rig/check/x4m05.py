@@ -174,7 +174,7 @@ def _describe(message: msg.DeviceMessage | None) -> str:
     if isinstance(message, msg.Ack):
         if message.parameter is None:
             return "ACK"
-        values = ", ".join(f"{v:.6g}" for v in message.values)
+        values = ", ".join(f"{v:.7g}" for v in message.values)
         return f"ACK 0x{message.parameter:02X} ({values}{'' if message.bins is None else f', {message.bins} bins'})"
     if isinstance(message, msg.Pong):
         return f"PONG 0x{message.value:08X}"
@@ -398,7 +398,7 @@ def _frame_areas(link: _Link, report: ConformanceReport) -> None:
             and reply.parameter == msg.X4Parameter.FRAME_AREA else None
         if got is None or got[2] != want[2] or abs(got[0] - want[0]) > 2e-6 or abs(got[1] - want[1]) > 2e-6:
             failure = (f"{start:g}–{end:g} m: {_describe(reply)}, expected ACK 0x14 "
-                       f"({want[0]:.6g}, {want[1]:.6g}, {want[2]} bins)")
+                       f"({want[0]:.7g}, {want[1]:.7g}, {want[2]} bins)")
             break
     report.add("§4.4 frame area ack", "applied start/end/bins = exact bin formula", not failure,
                failure or f"{len(AREAS_M)} areas snapped exactly, incl. 0–9.664 m → {msg.MAX_BINS} bins")
