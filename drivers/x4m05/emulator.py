@@ -368,7 +368,7 @@ class X4M05Emulator:
         elif code == msg.Command.TIME_REQUEST:
             reply = self._on_time_request(payload, receive_t)
         elif code in (msg.Command.X4DRIVER, msg.Command.MOD_SETMODE) and not self._ready:
-            reply = msg.encode_error(msg.ErrorCode.BUSY)  # the X4 is still being initialised
+            reply = msg.encode_error(msg.ErrorCode.BUSY)  # the X4 is still being initialised (§4.8 step 2)
         elif code == msg.Command.X4DRIVER:
             reply = self._on_x4driver(payload)
         elif code == msg.Command.MOD_SETMODE:
