@@ -217,3 +217,15 @@ def test_find_port_picks_the_board_by_usb_serial_number(monkeypatch: pytest.Monk
         driver.find_port(serial_number="AA")  # the CP210x has it, but not the ESP32-S3 id
     with pytest.raises(RigError, match="serial number 'nope'"):
         X4M05(X4M05Config(usb_serial="nope")).open()
+
+
+def test_wait_ready_pings_through_not_ready_while_the_x4_boots(scene) -> None:
+    with X4M05Emulator(scene, boot_s=1.0) as emu, X4M05(X4M05Config(port=emu.port)) as radar:
+        assert radar.ping() is False  # the port opens during boot: NOT_READY
+        with pytest.raises(RigError, match="rejected by device: BUSY"):
+            radar.set_fps(17)
+        radar.wait_ready(timeout_s=5.0)
+        assert radar.ping() is True and radar.set_fps(17) == pytest.approx(17.049, abs=5e-4)
+    with X4M05Emulator(scene, boot_s=60.0) as emu, X4M05(X4M05Config(port=emu.port)) as radar:
+        with pytest.raises(RigError, match=r"still not initialised \(PONG NOT_READY\) after 0.2 s"):
+            radar.wait_ready(timeout_s=0.2)

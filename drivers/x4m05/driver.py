@@ -205,6 +205,14 @@ class X4M05:
         reply = self._request(msg.encode_ping(), msg.Pong, "ping")
         return reply.ready
 
+    def wait_ready(self, timeout_s: float = 5.0, interval_s: float = 0.1) -> None:
+        """PROTOCOL.md §4.7's host rule: ping until PONG says READY (the boot status frame is lost on open)."""
+        deadline = time.monotonic() + timeout_s
+        while not self.ping():
+            if time.monotonic() >= deadline:
+                raise RigError(f"X4M05 {self.port}: X4 still not initialised (PONG NOT_READY) after {timeout_s:g} s")
+            time.sleep(interval_s)
+
     def firmware_version(self) -> str:
         return self._request(msg.encode_get_firmware_version(), msg.StringReply, "firmware_version").text
 
