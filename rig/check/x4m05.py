@@ -92,7 +92,7 @@ class _Link:
     reply_times: list[tuple[str, float]] = field(default_factory=list)
     unsolicited: list[str] = field(default_factory=list)
     order: int = 0
-    messages: int = 0
+    probes_sent: int = 0
 
     def damage(self) -> int:
         return sum(getattr(self.parser.stats, name) for name in _DAMAGE)
@@ -115,7 +115,6 @@ class _Link:
                     self._dispatch(payload, now)
 
     def _dispatch(self, payload: bytes, host_s: float) -> None:
-        self.messages += 1
         try:
             message = msg.decode_device_message(payload)
         except msg.MessageError as exc:
@@ -158,6 +157,7 @@ class _Link:
 
     def probe(self, sequence: int) -> _Probe | None:
         """One time request: t0 just before writing, t3 when the reply is parsed (§4.6)."""
+        self.probes_sent += 1
         t0 = time.monotonic()
         reply = self.send(framing.encode(msg.encode_time_request(sequence)), f"TIME REQUEST #{sequence}")
         if reply is None or not isinstance(reply.message, msg.TimeReply):
@@ -624,14 +624,14 @@ def _judge_clock(link: _Link, report: ConformanceReport, probes: list[_Probe], b
                problems[0] + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else "") if problems else
                f"{len(probes)} time replies and {len(stamps)} frame stamps in order")
 
-    expected = [p.sequence for p in probes]
+    sent = link.probes_sent - 1  # the escaped-sequence probe is judged under §2
     echo = next((p for p in probes if p.echoed != p.sequence), None)
     slow = max((p.sample.device_send_s - p.sample.device_receive_s for p in valid), default=0.0)
-    ok = echo is None and slow <= DEADLINE_S and len(probes) >= 2 * PROBES_PER_BURST
+    ok = echo is None and slow <= DEADLINE_S and len(probes) == sent
     report.add("§4.6 time request", "21-byte TIME REPLY, sequence echoed, t2 − t1 ≤ 100 ms", ok,
                f"#{echo.sequence} answered as #{echo.echoed}" if echo else
-               f"{len(probes)} of {len(expected)} replies, t2 − t1 ≤ {slow * 1e3:.2f} ms"
-               if ok else f"{len(probes)} replies, t2 − t1 up to {slow * 1e3:.1f} ms")
+               f"{len(probes)} of {sent} requests answered, t2 − t1 ≤ {slow * 1e3:.2f} ms"
+               + ("" if ok else f" (limit {DEADLINE_S * 1e3:.0f} ms, all answered)"))
 
     good = set(id(p) for p in valid)
     a = [p for p in burst_a if id(p) in good]
