@@ -139,9 +139,13 @@ def _add_check(sub: argparse._SubParsersAction) -> None:
     csub = p.add_subparsers(dest="check_name", required=True)
     from rig.check import CHECKS
 
+    # Like the benchmarks, a check's options (and its driver imports) load only for its own command line.
+    wanted = _ARGV[1] if len(_ARGV) > 1 and _ARGV[0] == "check" else None
     for name, (help_text, _module, add_arguments, runner) in CHECKS.items():
         c = csub.add_parser(name, help=help_text)
-        add_arguments(c)
+        if name == wanted:
+            add_arguments(c)
+            add_rig_option(c)
         c.set_defaults(func=runner)
 
 

@@ -153,8 +153,7 @@ def open_x4m05(places: SearchPlaces, profile: RigProfile) -> OpenedRadar:
     port = find_x4m05_port(places, profile)
     driver = X4M05(X4M05Config(port=port.device)).open()
     try:
-        if not driver.ping():
-            raise RigError(f"X4M05 {port.device}: the firmware says the X4 is not ready")
+        driver.wait_ready()  # PROTOCOL.md §4.7: opening the port loses the boot status; ping until READY
         firmware = driver.firmware_version()
         actual_hz = driver.set_fps(profile.radar.frame_rate_hz)
         start, end = profile.radar.frame_area_m

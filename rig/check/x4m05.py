@@ -730,7 +730,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from drivers.x4m05.emulator import DEFECTS
 
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--port", help="serial device of the ESP32-S3 (default: found by USB id 303A:1001)")
+    where.add_argument("--port", help="serial device of the ESP32-S3 (default: the board the rig profile names)")
     where.add_argument("--usb-serial", metavar="SERIAL", help="pick the ESP32-S3 with this USB serial number")
     where.add_argument("--sim", action="store_true", help="check the firmware emulator on a simulated scene")
     parser.add_argument("--sim-defect", action="append", default=[], choices=sorted(DEFECTS), metavar="DEFECT",
@@ -738,6 +738,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         + "; ".join(f"{k}: {v}" for k, v in DEFECTS.items()))
     parser.add_argument("--stream-s", type=float, default=3.0, help="seconds of streaming to judge (default 3)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+
+
+def _profile_port(args: argparse.Namespace) -> str:
+    """The board the rig profile names (``--usb-serial`` overriding its serial), found as ``rig run`` finds it."""
+    import dataclasses
+
+    from rig.connect import find_x4m05_port
+    from rig.device_set import lab_places
+    from rig.profile import find_profile
+
+    profile = find_profile(getattr(args, "rig", None))
+    if args.usb_serial:
+        profile = dataclasses.replace(profile, radar=dataclasses.replace(profile.radar, usb_serial=args.usb_serial,
+                                                                           port=None))
+    return find_x4m05_port(lab_places(), profile).device
 
 
 def check_x4m05(args: argparse.Namespace) -> int:
@@ -751,7 +766,5 @@ def check_x4m05(args: argparse.Namespace) -> int:
             report = check_port(port, stream_s=args.stream_s)
         report.target = f"{port} (emulator{', defects ' + ', '.join(args.sim_defect) if args.sim_defect else ''})"
     else:
-        from drivers.x4m05.driver import find_port
-
-        report = check_port(args.port or find_port(serial_number=args.usb_serial), stream_s=args.stream_s)
+        report = check_port(args.port or _profile_port(args), stream_s=args.stream_s)
     return print_report(report, args.json)
