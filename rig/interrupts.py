@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 
@@ -36,15 +36,23 @@ def sigterm_as_abort() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def deferred_interrupts() -> Iterator[list[str]]:
-    """Shutdown must run to the end: Ctrl-C/SIGTERM meanwhile are remembered, not raised."""
+def deferred_interrupts(on_signal: Callable[[str], None] | None = None) -> Iterator[list[str]]:
+    """Shutdown must run to the end: Ctrl-C/SIGTERM meanwhile are remembered (and ``on_signal`` told,
+    so the operator knows why nothing happens at once), not raised."""
     pending: list[str] = []
     if threading.current_thread() is not threading.main_thread():
         yield pending
         return
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def remember(signum: int, _frame: Any) -> None:
+        name = signal.Signals(signum).name
+        if not pending and on_signal is not None:
+            on_signal(name)
+        pending.append(name)
+
     for sig in previous:
-        signal.signal(sig, lambda signum, _f: pending.append(signal.Signals(signum).name))
+        signal.signal(sig, remember)
     try:
         yield pending
     finally:

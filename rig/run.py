@@ -294,16 +294,26 @@ class LiveRig:
             raise
         finally:
             self._current = None
-            with deferred_interrupts() as pending:
-                result = self._finish(trial, catalogued.id, analyses, error)
+            with deferred_interrupts(on_signal=self._shutdown_notice) as pending:
+                result = self._finish(trial, catalogued.id, error)
             self.results.append(result)
+            if result.status == "complete" and not pending:
+                # Scoring is not part of the safe shutdown: Ctrl-C here leaves the trial complete but
+                # unscored, which --resume (or rig score) scores later.
+                result.scores = self._score(catalogued.id, self.archive.trial_path(catalogued), trial.conditions,
+                                            analyses)
+                if "error" in result.scores:
+                    result.error = result.scores["error"]
             self.console.trial_finished(result, planned.duration_s)
             if pending and error is None:
                 raise OperatorAbort(f"{pending[0]} during shutdown")
 
-    def _finish(self, trial: LiveTrial, trial_id: str, analyses: Sequence[Analysis],
-                error: BaseException | None) -> TrialResult:
-        """Base first, then the file (outcome marked), then the catalog, then the score."""
+    def _shutdown_notice(self, signal_name: str) -> None:
+        self.console.note(f"{signal_name}: stopping the base and closing the trial's file first; this cannot be "
+                          "cut short (the session then ends)")
+
+    def _finish(self, trial: LiveTrial, trial_id: str, error: BaseException | None) -> TrialResult:
+        """Base first, then the file (outcome marked), then the catalog."""
         recording = trial.recording
         assert recording is not None
         trial.stop_motion()
@@ -333,16 +343,12 @@ class LiveRig:
         except RigError as exc:  # unreadable: catalogued interrupted, with the reason
             result.status, result.error = "aborted", str(exc)
             return result
-        if status == "complete":
-            result.scores = self._score(trial_id, summary.path, trial.conditions, analyses)
-            if "error" in result.scores:
-                result.error = result.scores["error"]
         return result
 
     def _score(self, trial_id: str, path: Path, conditions: TrialConditions, analyses: Sequence[Analysis]) -> dict[str, Any]:
         from rig.score import catalog_scores, score_path, score_recording
 
-        self.console.note(f"{conditions.name}: scoring against the UWB reference …")
+        self.console.note(f"{conditions.name}: scoring against the UWB reference … (Ctrl-C leaves it for --resume)")
         try:
             report = score_recording(path)
             data = report.to_json()
@@ -392,6 +398,35 @@ def resolve_params(spec: Any, overrides: dict[str, Any], stored: dict[str, Any] 
     return params
 
 
+def check_operator(assume_yes: bool) -> None:
+    """Prompts need a person at a terminal (or --yes): known before a session is created, not at the first prompt."""
+    import sys
+
+    if assume_yes:
+        return
+    stdin = sys.stdin
+    if stdin is None or stdin.closed or not stdin.isatty():
+        raise RigError("no operator at the terminal (stdin is not a terminal); answer prompts with --yes")
+
+
+def check_disk(plan: Plan, root: Path | str | None) -> None:
+    """The longest trial fits on the archive's disk, with the recorder's reserve (checked again per trial)."""
+    import shutil
+
+    from rig.archive import default_root
+    from rig.record.recorder import RecorderConfig
+
+    folder = Path(root) if root is not None else default_root()
+    existing = next((p for p in [folder, *folder.resolve().parents] if p.exists()), Path("/"))
+    config = RecorderConfig()
+    longest = max(t.duration_s for t in plan.trials)
+    needed = config.expected_bytes_per_s * (longest + 30.0) + config.reserve_bytes
+    free = shutil.disk_usage(existing).free
+    if free < needed:
+        raise RigError(f"{folder}: {free / 1e9:.1f} GB free, the longest trial ({longest:.0f} s) needs "
+                       f"~{needed / 1e9:.1f} GB; free space or shorten trial_s")
+
+
 def choose_device_set(sim: bool, rig: str | Path | None) -> DeviceSet:
     """``--sim``: the simulated set (on ``--rig``'s profile if given, else the built-in ``sim``); else the lab's."""
     from rig.profile import find_profile
@@ -437,6 +472,8 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
     if dry_run:
         console.note(f"dry run: {len(plan.trials)} trial(s), {plan.total_s:.0f} s of recording; nothing moved")
         return result
+    check_operator(assume_yes)
+    check_disk(plan, archive_root)
     device_set.check_present()
     archive = archive or Archive(archive_root)
     with archive:
