@@ -366,3 +366,42 @@ def test_a_device_lost_mid_trial_aborts_it_base_stopped_file_readable_reason_cat
     firmware = lost["world"].robot_base.firmware
     assert firmware.physics.at_rest and firmware.state == BaseState.IDLE
     assert any(e.startswith("trial aborted: trial speed_10: l515 lost") for e in _events(Archive(tmp_path).trial_path(trial)))
+
+
+def test_kill_9_mid_trial_shows_interrupted_and_resume_recovers_it_then_retries(tmp_path: Path) -> None:
+    """kill -9 of ``rig run`` mid-trial: the catalog says the trial is interrupted (not complete, not
+    missing), verify fails on it, and --resume rebuilds the file (the killed one is kept) and records
+    the trial again."""
+    from rig.record.recover import scan
+
+    argv = [sys.executable, "-m", "rig.cli", "run", "speed", "--participant", "P07", "--sim", "--yes",
+            "--root", str(tmp_path), *[f"--set={k}={v}" for k, v in {**FAST, "speeds_cm_s": "0"}.items()]]
+    proc = subprocess.Popen(argv, cwd=Path(__file__).parents[1], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 120  # an upper bound only: we wait for frames on disk, not for a time
+        frames = 0
+        while frames < 20:
+            assert proc.poll() is None and time.monotonic() < deadline, "no depth frames on disk"
+            files = list(tmp_path.rglob("speed_0.mcap"))
+            frames = scan(files[0]).topics.get("/lidar/depth").count if files and scan(files[0]).topics.get("/lidar/depth") else 0
+            time.sleep(0.2)
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    archive = Archive(tmp_path)
+    (session,) = archive.sessions()
+    (trial,) = archive.trials(session.id)
+    assert trial.status == "recording"  # its writer is gone: verify calls it interrupted
+    assert [p.kind for p in archive.verify(session.id)] == ["interrupted"]
+    killed = archive.trial_path(trial).read_bytes()
+    result = run_protocol("speed", "P07", sim=True, overrides={}, root=tmp_path, resume=session.id, quiet=True)
+    trials = {t.name: t for t in Archive(tmp_path).trials(session.id)}
+    assert set(trials) == {"speed_0", "speed_0-2"}
+    recovered = trials["speed_0"]
+    assert recovered.status == "recovered" and recovered.original.endswith("speed_0.mcap")
+    assert recovered.path.endswith("speed_0.recovered.mcap") and "interrupted" in recovered.reason
+    assert (tmp_path / recovered.original).read_bytes() == killed  # nothing recorded is lost or rewritten
+    assert recording.read_info(tmp_path / recovered.path).topics["/lidar/depth"] >= 20
+    assert trials["speed_0-2"].status == "complete" and [t.status for t in result.trials] == ["complete"]
+    assert Archive(tmp_path).verify(session.id) == []
