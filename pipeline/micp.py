@@ -29,22 +29,19 @@ nearest-neighbour candidates (see :class:`_NearestNeighbours`), which returns
 exactly what a fresh tree search would, so the two remain two distinct
 optimisations that differ only in the weights.
 
-Speed (``rig bench micp``): per frame the cost is one tree search of the
+Speed (``rig bench micp``, :mod:`rig.bench.micp`): per frame the cost is one tree search of the
 thinned source (``max_source_points``, 2000) plus a few thousand-point passes
 per iteration; warm start from the previous frame's transform, or better from
 :func:`constant_velocity_init`.  The passes are compiled with numba when it is
-installed (pinned by the lead, see the report); otherwise the same formulas run
+installed (a dependency in pyproject.toml); otherwise the same formulas run
 in numpy, about 3x slower per iteration.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
-import json
 import math
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -726,238 +723,6 @@ def roi_weights(roi_mask: np.ndarray, roi_weight: float = 0.2) -> np.ndarray:
     return np.where(mask, roi_weight, 1.0)
 
 
-# --------------------------------------------------------------------------
-# Synthetic seated person (benchmark and tests)
-# --------------------------------------------------------------------------
-
-# Ellipsoids of a seated person in body coordinates (camera convention: x right,
-# y down, z away from the camera; origin at the sternum, metres): centre, semi-axes.
-_BODY_PARTS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
-    "chest": ((0.0, -0.05, 0.0), (0.17, 0.25, 0.11)),
-    "abdomen": ((0.0, 0.18, 0.01), (0.15, 0.14, 0.11)),
-    "head": ((0.0, -0.45, 0.02), (0.09, 0.11, 0.10)),
-    "neck": ((0.0, -0.32, 0.03), (0.05, 0.06, 0.05)),
-    "left_upper_arm": ((-0.21, -0.05, 0.02), (0.05, 0.20, 0.05)),
-    "right_upper_arm": ((0.21, -0.05, 0.02), (0.05, 0.20, 0.05)),
-    "left_forearm": ((-0.15, 0.27, -0.12), (0.045, 0.045, 0.15)),
-    "right_forearm": ((0.15, 0.27, -0.12), (0.045, 0.045, 0.15)),
-    "left_thigh": ((-0.10, 0.36, -0.20), (0.075, 0.07, 0.24)),
-    "right_thigh": ((0.10, 0.36, -0.20), (0.075, 0.07, 0.24)),
-}
-# The RoI: the front of chest and abdomen within this box (body coordinates).
-_ROI_X_M = 0.12
-_ROI_Y_M = (-0.20, 0.26)
-# L515 depth at 320x240: 70 x 55 degree field of view.
-_L515_320x240 = (320, 240, 160.0 / math.tan(math.radians(35.0)), 120.0 / math.tan(math.radians(27.5)))
-
-
-@dataclass(frozen=True)
-class SyntheticFrame:
-    """One rendered depth frame of the seated person, as a camera-frame cloud."""
-
-    points: np.ndarray  # (N, 3) camera frame, metres
-    roi: np.ndarray  # (N,) bool: point lies on the chest/abdomen RoI
-
-
-def _roi_bump(body_points: np.ndarray) -> np.ndarray:
-    """Smooth 0..1 window over the RoI (1 in its middle, 0 at and beyond its edge)."""
-    x, y = body_points[:, 0], body_points[:, 1]
-    y_mid, y_half = (_ROI_Y_M[0] + _ROI_Y_M[1]) / 2, (_ROI_Y_M[1] - _ROI_Y_M[0]) / 2
-    u, v = np.clip(np.abs(x) / _ROI_X_M, 0, 1), np.clip(np.abs(y - y_mid) / y_half, 0, 1)
-    front = body_points[:, 2] < 0.02  # chest/abdomen front surface, not the arms behind
-    return np.cos(u * math.pi / 2) ** 2 * np.cos(v * math.pi / 2) ** 2 * front
-
-
-def render_seated_person(
-    body_to_camera: np.ndarray,
-    breathing_m: float = 0.0,
-    depth_noise_m: float = 0.002,
-    rng: np.random.Generator | None = None,
-) -> SyntheticFrame:
-    """Ray-cast the seated person as a 320x240 L515 depth frame would sample it.
-
-    ``body_to_camera`` places the body (4x4); ``breathing_m`` moves the RoI's
-    front surface along the body's z (negative = toward a camera in front) with
-    a smooth window; noise is added along each pixel's ray.
-    """
-    width, height, fx, fy = _L515_320x240
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    rays = np.stack([(u.ravel() - width / 2) / fx, (v.ravel() - height / 2) / fy, np.ones(u.size)], axis=1)
-    rotation, offset = body_to_camera[:3, :3], body_to_camera[:3, 3]
-    origin_body = -rotation.T @ offset
-    rays_body = rays @ rotation  # each ray expressed in body axes
-    depth = np.full(len(rays), np.inf)
-    for centre, axes in _BODY_PARTS.values():
-        o = (origin_body - np.asarray(centre)) / np.asarray(axes)
-        d = rays_body / np.asarray(axes)
-        a, b, c = np.einsum("ij,ij->i", d, d), d @ o, o @ o - 1.0
-        disc = b * b - a * c
-        hit = disc > 0
-        s = np.where(hit, (-b - np.sqrt(np.where(hit, disc, 0.0))) / a, np.inf)
-        depth = np.minimum(depth, np.where(s > 0, s, np.inf))
-    hit = np.isfinite(depth)
-    rng = np.random.default_rng(0) if rng is None else rng
-    depth = depth[hit] + rng.normal(0.0, depth_noise_m, hit.sum())
-    camera_points = rays[hit] * depth[:, None]
-    body_points = (camera_points - offset) @ rotation
-    bump = _roi_bump(body_points)
-    body_points[:, 2] += breathing_m * bump
-    return SyntheticFrame(points=body_points @ rotation.T + offset, roi=bump > 0.05)
-
-
 def rigid_transform(rotation_deg: tuple[float, float, float], translation_m: tuple[float, float, float]) -> np.ndarray:
     """4x4 transform from xyz rotation-vector components (degrees) and a translation."""
     return _motion_transform(np.r_[np.radians(np.asarray(rotation_deg, dtype=np.float64)), translation_m])
-
-
-def person_at(distance_m: float) -> np.ndarray:
-    """Body-to-camera pose of a person seated facing the camera at ``distance_m``."""
-    return rigid_transform((0.0, 0.0, 0.0), (0.0, 0.0, distance_m))
-
-
-# --------------------------------------------------------------------------
-# Benchmark: `rig bench micp`
-# --------------------------------------------------------------------------
-
-
-@dataclass
-class _BenchRow:
-    distance_m: float
-    reference_points: int
-    source_points: int  # after thinning
-    ms_median: float  # wall time of one ICP+MICP pair
-    ms_p90: float
-    cpu_ms_median: float  # process CPU time of one pair (less sensitive to other load)
-    iterations_icp: float  # mean per frame
-    iterations_micp: float
-    nn_queries: float  # mean points sent to the NN index per pair
-    device_error_mm: float  # RMS of MICP translation_z - true device motion
-    respiration_corr: float  # correlation of the ICP-MICP z difference with the true chest motion
-    respiration_gain: float  # least-squares slope of that difference on the true chest motion
-    # Machine calibration taken in the same run: one iteration of Open3D's own
-    # point-to-plane ICP on the full (unthinned) source cloud.
-    open3d_ms_per_iteration: float
-
-
-def _open3d_ms_per_iteration(reference: ReferenceCloud, frames: list[np.ndarray], config: ICPConfig) -> float:
-    """Median wall time of one Open3D point-to-plane iteration over a few frames (for comparison)."""
-    import open3d as o3d
-
-    registration = o3d.pipelines.registration
-    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(reference.points)))
-    target.normals = o3d.utility.Vector3dVector(np.array(reference.normals))
-    iterations, times = 5, []
-    for points in frames[:5]:
-        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        start = time.perf_counter()
-        registration.registration_icp(
-            source,
-            target,
-            config.max_correspondence_m,
-            np.eye(4),
-            registration.TransformationEstimationPointToPlane(),
-            registration.ICPConvergenceCriteria(0.0, 0.0, iterations),
-        )
-        times.append((time.perf_counter() - start) / iterations)
-    return float(np.median(times) * 1000)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``rig bench micp``."""
-    parser.add_argument("--distances", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0], help="person distances, m")
-    parser.add_argument("--frames", type=int, default=60, help="frames per distance (30 Hz)")
-    parser.add_argument("--speed", type=float, default=0.20, help="peak device speed along z, m/s")
-    parser.add_argument("--breathing-mm", type=float, default=5.0, help="chest displacement amplitude, mm")
-    parser.add_argument("--noise-mm", type=float, default=2.0, help="depth noise (1 sigma), mm")
-    parser.add_argument("--max-source-points", type=int, default=ICPConfig.max_source_points)
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-
-
-def _bench_scene(distance_m: float, args: argparse.Namespace) -> tuple[SyntheticFrame, list[np.ndarray], np.ndarray, np.ndarray]:
-    """Reference frame, moving-device frames, true device z motion and true chest motion toward the camera."""
-    rng = np.random.default_rng(int(distance_m * 1000))
-    times = np.arange(args.frames) / 30.0
-    motion_hz, breath_hz = 0.5, 0.25  # device goes to and fro at args.speed peak; 15 breaths a minute
-    device_z = args.speed / (2 * math.pi * motion_hz) * np.sin(2 * math.pi * motion_hz * times)
-    chest_toward = args.breathing_mm / 1000 * 0.5 * (1 - np.cos(2 * math.pi * breath_hz * times))
-    first = render_seated_person(person_at(distance_m), 0.0, args.noise_mm / 1000, rng)
-    frames = [
-        render_seated_person(person_at(distance_m - dz), -chest, args.noise_mm / 1000, rng).points
-        for dz, chest in zip(device_z, chest_toward)
-    ]
-    return first, frames, device_z, chest_toward
-
-
-def _bench_distance(distance_m: float, args: argparse.Namespace, config: ICPConfig) -> _BenchRow:
-    """Track the moving device over ``args.frames`` frames at one distance, as the pipeline would."""
-    first, frames, device_z, chest_toward = _bench_scene(distance_m, args)
-    reference = ReferenceCloud(first.points, config=config)
-    micp_weights = roi_weights(first.roi)
-    history_icp, history_micp = [np.eye(4)] * 2, [np.eye(4)] * 2
-    wall, cpu, pairs = [], [], []
-    for points in frames:
-        start_wall, start_cpu = time.perf_counter(), time.process_time()
-        pair = register_pair(
-            reference,
-            None,
-            micp_weights,
-            points,
-            constant_velocity_init(history_icp[-1], history_icp[-2]),
-            constant_velocity_init(history_micp[-1], history_micp[-2]),
-            config,
-        )
-        wall.append(time.perf_counter() - start_wall)
-        cpu.append(time.process_time() - start_cpu)
-        history_icp.append(pair.icp.transform)
-        history_micp.append(pair.micp.transform)
-        pairs.append(pair)
-    difference = np.array([p.z_difference_m for p in pairs])
-    truth = chest_toward - chest_toward.mean()
-    centred = difference - difference.mean()
-    micp_z = np.array([p.micp.translation_z for p in pairs])
-    return _BenchRow(
-        distance_m=distance_m,
-        reference_points=len(reference),
-        source_points=min(len(frames[-1]), config.max_source_points or len(frames[-1])),
-        ms_median=float(np.median(wall) * 1000),
-        ms_p90=float(np.percentile(wall, 90) * 1000),
-        cpu_ms_median=float(np.median(cpu) * 1000),
-        iterations_icp=float(np.mean([p.icp.iterations for p in pairs])),
-        iterations_micp=float(np.mean([p.micp.iterations for p in pairs])),
-        nn_queries=float(np.mean([p.nn_queries for p in pairs])),
-        device_error_mm=float(np.sqrt(np.mean((micp_z - device_z) ** 2)) * 1000),
-        respiration_corr=float(np.dot(centred, truth) / (np.linalg.norm(centred) * np.linalg.norm(truth))),
-        respiration_gain=float(np.dot(centred, truth) / np.dot(truth, truth)),
-        open3d_ms_per_iteration=_open3d_ms_per_iteration(reference, frames, config),
-    )
-
-
-def bench_micp(args: argparse.Namespace) -> int:
-    """Time ICP+MICP per frame on a rendered seated person tracked by a moving device."""
-    if args.frames < 3:
-        raise RigError(f"--frames: need at least 3 frames, got {args.frames}")
-    config = ICPConfig(max_source_points=args.max_source_points)
-    rows = [_bench_distance(d, args, config) for d in args.distances]
-    if args.json:
-        print(json.dumps({"benchmark": "micp", "config": asdict(config), "rows": [asdict(r) for r in rows]}))
-        return 0
-    from rich.console import Console
-    from rich.table import Table
-
-    table = Table(
-        title=f"ICP+MICP per frame: {args.frames} frames, device {args.speed} m/s, chest {args.breathing_mm} mm, "
-        f"noise {args.noise_mm} mm"
-    )
-    columns = ("dist m", "ref pts", "src pts", "ms med", "ms p90", "cpu ms", "its ICP", "its MICP", "NN pts",
-               "dev err mm", "resp corr", "resp gain", "o3d ms/it")
-    for column in columns:
-        table.add_column(column, justify="right")
-    for r in rows:
-        table.add_row(
-            f"{r.distance_m:.1f}", str(r.reference_points), str(r.source_points), f"{r.ms_median:.2f}",
-            f"{r.ms_p90:.2f}", f"{r.cpu_ms_median:.2f}", f"{r.iterations_icp:.1f}", f"{r.iterations_micp:.1f}",
-            f"{r.nn_queries:.0f}", f"{r.device_error_mm:.3f}", f"{r.respiration_corr:.3f}", f"{r.respiration_gain:.3f}",
-            f"{r.open3d_ms_per_iteration:.2f}",
-        )
-    Console().print(table)
-    return 0

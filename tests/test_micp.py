@@ -16,13 +16,12 @@ from pipeline.micp import (
     RobustKernel,
     _NearestNeighbours,
     constant_velocity_init,
-    person_at,
     register,
     register_pair,
-    render_seated_person,
     rigid_transform,
     roi_weights,
 )
+from rig.bench.seated_person import person_at, render_seated_person
 from rig.errors import RigError
 
 DISTANCE_M = 2.0

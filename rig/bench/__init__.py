@@ -18,7 +18,7 @@ _TABLE: dict[str, tuple[str, str, str, str]] = {
     "speed": ("frames per second of the whole pipeline on a 60 s L515 trial, per stage",
               "rig.bench.speed", "add_arguments", "bench_speed"),
     "micp": ("ICP/MICP registration time and iterations on synthetic person clouds",
-             "pipeline.micp", "add_arguments", "bench_micp"),
+             "rig.bench.micp", "add_arguments", "bench_micp"),
     "segmentation": ("person-segmentation model latency", "pipeline.segmentation_model", "add_arguments",
                      "bench_segmentation"),
     "uwb": ("UWB respiration-rate error against the scene truth over 0.5–5 m", "pipeline.uwb", "add_arguments",
