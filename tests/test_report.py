@@ -10,7 +10,9 @@ import pytest
 from PIL import Image
 
 from pipeline.analyze import PipelineConfig
-from rig import report as report_module
+from rig.report import figures as report_figures
+from rig.report import series as report_series
+from rig.report import trials as report_trials
 from rig.archive import Archive
 from rig.cli import main
 from rig.score import ScoreConfig, add_simulated_uwb, score_recording
@@ -102,7 +104,7 @@ def test_computed_scores_agree_with_rig_score(built):
         path = arch.trial_path(slow)
     config = ScoreConfig(pipeline=PipelineConfig(truth_masks=True), window_s=10.0, hop_s=2.0)
     expected = score_recording(path, config).to_json()["pairs"][0]
-    cached = report_module.load_series(out / "cache" / "slow.npz", report_module.cache_key(slow.sha256, config))
+    cached = report_series.load_series(out / "cache" / "slow.npz", report_series.cache_key(slow.sha256, config))
     assert cached is not None and len(cached.pairs) == 1
     got = cached.pairs[0].metrics
     for key in ("lidar_rate_bpm", "uwb_rate_bpm", "rate_error_bpm", "waveform_r", "lag_s", "windows"):
@@ -112,7 +114,7 @@ def test_computed_scores_agree_with_rig_score(built):
     entries = {e.trial.name: e for e in _entries(root, session_id, out, config)}
     assert (entries["fast"].speed_m_s, entries["fast"].distance_m) == (0.2, 2.0)
     assert (entries["slow"].speed_m_s, entries["slow"].distance_m) == (0.1, 2.5)
-    points = report_module.bland_altman_points(list(entries.values()))
+    points = report_figures.bland_altman_points(list(entries.values()))
     assert sorted(label for label, _, _ in points) == ["fast", "slow"]
     assert all(lidar.size >= 3 and np.all(np.abs(lidar - uwb) < 3) for _, lidar, uwb in points)
 
@@ -120,7 +122,7 @@ def test_computed_scores_agree_with_rig_score(built):
 def _entries(root, session_id, out, config):
     with Archive(root) as arch:
         s = arch.session(session_id)
-        return [report_module.collect_trial(arch, s, t, config, out / "cache", False) for t in arch.trials(s.id)]
+        return [report_trials.collect_trial(arch, s, t, config, out / "cache", False) for t in arch.trials(s.id)]
 
 
 SEGMENTATION = {
@@ -145,7 +147,7 @@ def test_table_i_appears_with_segmentation_scores_and_the_second_report_uses_the
     def must_not_run(*_args, **_kwargs):
         raise AssertionError("the cached series should have been reused")
 
-    monkeypatch.setattr(report_module, "compute_series", must_not_run)
+    monkeypatch.setattr(report_series, "compute_series", must_not_run)
     assert main(["report", session_id, "--root", str(root), "-o", str(out), "--truth-masks", *WINDOW]) == 0
     capsys.readouterr()
     text = (out / "index.html").read_text()
@@ -185,13 +187,13 @@ def test_a_missing_session_or_archive_is_one_line(session, tmp_path, capsys):
 
 
 def test_a_stale_or_damaged_cache_is_recomputed(tmp_path):
-    series = report_module.TrialSeries([], [], "no UWB frames")
+    series = report_series.TrialSeries([], [], "no UWB frames")
     path = tmp_path / "t.npz"
-    report_module.save_series(path, "key-a", series)
-    assert report_module.load_series(path, "key-a").uwb_problem == "no UWB frames"
-    assert report_module.load_series(path, "key-b") is None
+    report_series.save_series(path, "key-a", series)
+    assert report_series.load_series(path, "key-a").uwb_problem == "no UWB frames"
+    assert report_series.load_series(path, "key-b") is None
     path.write_bytes(b"not a zip")
-    assert report_module.load_series(path, "key-a") is None
+    assert report_series.load_series(path, "key-a") is None
 
 
 def test_figures_a_new_report_no_longer_draws_are_removed(built):

@@ -1,0 +1,184 @@
+"""What a report says about each trial: its conditions, its scores (catalog first), its Table I entry.
+
+The scores come from the catalog, then ``<trial>.score.json``'s windows, else the computed series
+(:mod:`rig.report.series`); aborted or unreadable trials keep an entry with why they are left out.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from rig.errors import RigError
+from rig.report.series import TrialSeries, trial_series
+
+if TYPE_CHECKING:
+    from rig.archive import Archive, Session, Trial
+    from rig.score import ScoreConfig
+
+SEGMENTATION_METHODS = (("raw", "Raw depth"), ("clahe", "CLAHE"))
+SEGMENTATION_FIELDS = ("details_lost_pct", "environment_pct", "rel_err_below_5pct")
+SPEED_KEYS = ("speed_m_s", "speed")
+DISTANCE_KEYS = ("distance_m", "distance")
+
+
+@dataclass
+class TrialEntry:
+    """Everything the report says about one trial."""
+
+    trial: Trial
+    participant: str
+    protocol: str
+    speed_m_s: float | None
+    distance_m: float | None
+    sensor: str | None
+    pairs: list[dict[str, Any]] = field(default_factory=list)
+    """Per LiDAR/UWB pair: the scores (catalog first, else computed) and the windowed rates."""
+    series: TrialSeries | None = None
+    notes: list[str] = field(default_factory=list)
+    software: str | None = None
+    segmentation: dict[str, Any] | None = None
+
+    @property
+    def plottable(self) -> bool:
+        """Aborted trials (incomplete by definition) and unanalysed ones stay out of every plot."""
+        return self.trial.status != "aborted" and self.series is not None
+
+    def conditions_text(self) -> str:
+        parts = []
+        if self.speed_m_s is not None:
+            parts.append(f"{self.speed_m_s * 100:g} cm/s")
+        if self.distance_m is not None:
+            parts.append(f"{self.distance_m:g} m")
+        if self.sensor:
+            parts.append(self.sensor)
+        return ", ".join(parts) or "–"
+
+    def title(self) -> str:
+        return f"{self.participant} · {self.protocol} · {self.trial.name} ({self.conditions_text()})"
+
+    def pair_label(self, pair: dict[str, Any]) -> str:
+        """Participant, with the LiDAR target where a trial has several people."""
+        return self.participant if len(self.pairs) < 2 else f"{self.participant}/T{pair['lidar_target']}"
+
+
+def _number(conditions: dict[str, Any], keys: tuple[str, ...], trial_id: str) -> float | None:
+    """The first of ``keys`` in ``conditions`` as a float; RigError naming the field if it is not a number."""
+    for key in keys:
+        if key in conditions and conditions[key] is not None:
+            value = conditions[key]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+                raise RigError(f"trial {trial_id}: condition {key!r} is {value!r}, expected a number")
+            return float(value)
+    return None
+
+
+def trial_conditions(session: Session, trial: Trial) -> dict[str, Any]:
+    """Session conditions overridden by the trial's (which come from the recording's ``trial`` metadata)."""
+    return {**session.conditions, **trial.conditions}
+
+
+def _score_file_pairs(recording_path: Path) -> dict[int, dict[str, Any]]:
+    """``<trial>.score.json`` pairs by LiDAR target ({} if none or unreadable)."""
+    from rig.score import score_path
+
+    path = score_path(recording_path)
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+        return {int(p["lidar_target"]): p for p in data.get("pairs", [])}
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise RigError(f"{path}: not a score file ({exc})") from exc
+
+
+def merge_pair_scores(stored: dict[str, Any] | None, score_file: dict[int, dict[str, Any]],
+                      series: TrialSeries | None) -> list[dict[str, Any]]:
+    """One dict per pair: stored summary (catalog) over the score file's over the computed metrics."""
+    computed = {p.lidar_target: {"lidar_target": p.lidar_target, "uwb_target": p.uwb_target, **p.metrics}
+                for p in (series.pairs if series else [])}
+    catalog = {int(p["lidar_target"]): p for p in (stored or {}).get("pairs", []) if "lidar_target" in p}
+    merged = []
+    for target in sorted(set(computed) | set(catalog) | set(score_file)):
+        pair = {**computed.get(target, {}), **score_file.get(target, {}), **catalog.get(target, {})}
+        pair["source"] = "catalog" if target in catalog else "score file" if target in score_file else "computed"
+        merged.append(pair)
+    return merged
+
+
+def validate_segmentation(value: Any, trial_id: str) -> dict[str, Any]:
+    """The ``segmentation`` score entry checked field by field (RigError naming the first bad one)."""
+    where = f"trial {trial_id}: scores.segmentation"
+    if not isinstance(value, dict):
+        raise RigError(f"{where} is {type(value).__name__}, expected an object")
+    distance = value.get("distance_m")
+    if isinstance(distance, bool) or not isinstance(distance, (int, float)) or not np.isfinite(distance):
+        raise RigError(f"{where}.distance_m is {distance!r}, expected a number")
+    for method, _ in SEGMENTATION_METHODS:
+        entry = value.get(method)
+        if not isinstance(entry, dict):
+            raise RigError(f"{where}.{method} is {entry!r}, expected an object with {', '.join(SEGMENTATION_FIELDS)}")
+        for name in SEGMENTATION_FIELDS[:2]:
+            number = entry.get(name)
+            if isinstance(number, bool) or not isinstance(number, (int, float)) or not np.isfinite(number):
+                raise RigError(f"{where}.{method}.{name} is {number!r}, expected a number (%)")
+        if not isinstance(entry.get("rel_err_below_5pct"), bool):
+            raise RigError(f"{where}.{method}.rel_err_below_5pct is {entry.get('rel_err_below_5pct')!r}, "
+                           "expected true or false")
+    return value
+
+
+def collect_trial(archive: Archive, session: Session, trial: Trial, config: ScoreConfig, cache_dir: Path,
+                  refresh: bool) -> TrialEntry:
+    """One trial's entry: conditions, series (unless aborted or unreadable) and scores."""
+    from rig import recording
+
+    conditions = trial_conditions(session, trial)
+    listed = conditions.get("participants")
+    single = listed[0] if isinstance(listed, list) and len(listed) == 1 else None
+    participant = str(conditions.get("participant") or single or session.participant)
+    entry = TrialEntry(trial, participant, session.protocol, _number(conditions, SPEED_KEYS, trial.id),
+                       _number(conditions, DISTANCE_KEYS, trial.id),
+                       str(conditions["sensor"]) if conditions.get("sensor") else None)
+    scores = trial.scores or {}
+    if "segmentation" in scores:
+        entry.segmentation = validate_segmentation(scores["segmentation"], trial.id)
+    path = archive.trial_path(trial)
+    if trial.status == "aborted":
+        entry.notes.append("aborted: left out of the plots")
+    else:
+        try:
+            entry.software = recording.read_info(path).metadata.get("software", {}).get("lidar_rig")
+            entry.series = trial_series(path, trial.sha256, config, cache_dir, refresh)
+        except RigError as exc:
+            entry.notes.append(f"not analysed: {exc}")
+    if entry.series is not None and entry.series.uwb_problem:
+        entry.notes.append(f"no UWB comparison: {entry.series.uwb_problem}")
+    score_file = _score_file_pairs(path) if path.is_file() else {}
+    entry.pairs = merge_pair_scores(scores, score_file, entry.series)
+    return entry
+
+
+def fmt(value: Any, digits: int = 2, unit: str = "") -> str:
+    """A number as the page and the figures write it: "–" where there is none."""
+    if value is None or isinstance(value, str) or not np.isfinite(value):
+        return "–"
+    return f"{value:.{digits}f}{unit}"
+
+
+def segmentation_rows(entries: list[TrialEntry]) -> list[list[str]]:
+    """Table I's rows, by distance: distance, then raw / CLAHE pairs of each metric."""
+    rows = []
+    for e in sorted((e for e in entries if e.segmentation), key=lambda e: float(e.segmentation["distance_m"])):
+        seg = e.segmentation
+        row = [f"{seg['distance_m']:g}"]
+        for name in SEGMENTATION_FIELDS:
+            for method, _ in SEGMENTATION_METHODS:
+                value = seg[method][name]
+                row.append(("✓" if value else "✗") if isinstance(value, bool) else f"{value:.3f}")
+        rows.append(row)
+    return rows
