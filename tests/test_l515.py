@@ -187,20 +187,21 @@ def test_frame_number_gaps_are_counted(wall: Scene) -> None:
 
 def test_unplug_is_detected_within_a_second_and_stops_cleanly(wall: Scene) -> None:
     sim = make_sim(wall)
-    reasons: list[str] = []
-    cam = L515(L515Config(serial=SERIAL, frame_timeout_s=0.5), context=sim.context, on_loss=reasons.append)
+    losses: list[tuple[int, str]] = []  # (when the reader thread declared the loss, why)
+    cam = L515(L515Config(serial=SERIAL, frame_timeout_s=0.5), context=sim.context,
+               on_loss=lambda reason: losses.append((time.monotonic_ns(), reason)))
     with sim:
         cam.start()
         assert cam.read(timeout_s=3.0) is not None
+        unplugged_ns = time.monotonic_ns()
         sim.unplug()
-        t_unplug = time.monotonic()
-        assert cam.lost.wait(2.0)
-        detected_after = time.monotonic() - t_unplug
+        assert cam.lost.wait(30.0)  # an upper bound only; the detection time is taken where it happens
         remaining = list(cam.frames())  # drains what was in flight, then ends instead of hanging
         cam.stop()
-    assert detected_after < 1.0
+    ((lost_ns, reason),) = losses
+    assert (lost_ns - unplugged_ns) / 1e9 < 1.0
     assert cam.state is StreamState.LOST and "unplugged" in cam.loss_reason
-    assert reasons == [cam.loss_reason]
+    assert reason == cam.loss_reason
     assert len(remaining) <= 3
     assert not any(t.name == "l515-reader" for t in threading.enumerate())
 

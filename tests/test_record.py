@@ -25,9 +25,9 @@ from mcap.reader import make_reader
 from rig import cli
 from rig.errors import RigError
 from rig.record.recorder import TOPIC_EVENTS, TOPIC_STATS, Recorder, RecorderConfig
-from rig.record.recover import read_sync_records, recover
+from rig.record.recover import read_sync_records, recover, scan
 from rig.record.free_running import FreeRunning, record_free_running
-from rig.sim_device_set import SimulatedDeviceSet
+from rig.sim_device_set import SimulatedDeviceSet, SimulatedWorld
 from rig.recording import decoders, iter_depth_frames, read_info
 
 REPO = Path(__file__).resolve().parents[1]
@@ -125,17 +125,37 @@ def test_inspect_lists_the_topics(session, capsys: pytest.CaptureFixture[str]) -
     assert "free-running" in out
 
 
+def _holds_more_than(path: Path, counts: dict[str, int]) -> bool:
+    """Whether the complete records of a file still being written hold more than ``counts`` messages per topic."""
+    if not path.is_file():
+        return False
+    topics = scan(path).topics
+    return all(topic in topics and topics[topic].count > n for topic, n in counts.items())
+
+
 def test_sigkill_mid_trial_then_recover_keeps_all_but_the_last_second(tmp_path: Path,
                                                                        capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "record", "--sim", "--duration", "60", "-o", str(path)],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 30
+    streaming, stderr_lines = threading.Event(), []
+
+    def read_stderr() -> None:  # drains the pipe to the end, so the recorder never blocks on it
         for line in proc.stderr:  # type: ignore[union-attr]
-            if "all devices streaming" in line or time.monotonic() > deadline:
-                break
-        time.sleep(3.0)
+            stderr_lines.append(line)
+            if "all devices streaming" in line:
+                streaming.set()
+
+    threading.Thread(target=read_stderr, daemon=True).start()
+    try:
+        assert streaming.wait(120), "".join(stderr_lines)
+        # Kill once the file holds what the assertions below need (more than a second of radar and
+        # telemetry, some depth), however slowly a loaded machine got there.
+        wanted = {"/uwb/baseband": 17, "/robot/telemetry": 20, "/lidar/depth": 0}
+        deadline = time.monotonic() + 120
+        while not _holds_more_than(path, wanted):
+            assert proc.poll() is None and time.monotonic() < deadline, "".join(stderr_lines)
+            time.sleep(0.2)
         killed_ns = time.time_ns()
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
@@ -155,16 +175,23 @@ def test_sigkill_mid_trial_then_recover_keeps_all_but_the_last_second(tmp_path: 
 
 
 def test_unwritable_folder_is_a_one_line_error_before_any_device_starts(tmp_path: Path,
-                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+                                                                         capsys: pytest.CaptureFixture[str],
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
+    built: list[str] = []
+
+    def no_simulator(*_args, **_kwargs):
+        built.append("simulated world")
+        raise AssertionError("a simulator was built before the destination was checked")
+
+    monkeypatch.setattr(SimulatedWorld, "running", no_simulator)
     for target in (blocker / "sub" / "x.mcap", Path("/proc/lidar-rig-test/x.mcap")):
-        started = time.monotonic()
         assert cli.main(["record", "--sim", "--duration", "1", "-o", str(target)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("rig: error: ") and "\n" not in err and "Traceback" not in err
         assert "folder" in err
-        assert time.monotonic() - started < 2.0  # refused before any simulator was built
+        assert built == []  # refused before any simulator was built
 
 
 def test_not_enough_free_space_is_refused_before_the_trial(tmp_path: Path) -> None:
@@ -177,18 +204,19 @@ def test_a_full_queue_drops_and_counts_without_blocking_the_reader(tmp_path: Pat
     path = tmp_path / "q.mcap"
     recorder = Recorder(path, RecorderConfig(queue_size=4)).start()
     stream = recorder.stream("device")
-    disk_free = threading.Event()
+    writer_stuck, disk_free, writer_free = threading.Event(), threading.Event(), threading.Event()
 
     def slow_disk(w) -> None:
-        disk_free.wait(5.0)
+        writer_stuck.set()
+        disk_free.wait(30.0)
+        writer_free.set()
         w.write_json("/test/slow", {"k": -1}, recorder.now_ns())
 
     assert stream.put("/test/slow", recorder.now_ns(), slow_disk)
-    time.sleep(0.1)  # the writer is now stuck in slow_disk
-    started = time.monotonic()
+    assert writer_stuck.wait(30.0)  # the writer took the item off the queue and is stuck in slow_disk
     accepted = [stream.put("/test/data", recorder.now_ns(),
                            lambda w, k=k: w.write_json("/test/data", {"k": k}, recorder.now_ns())) for k in range(10)]
-    assert time.monotonic() - started < 0.05
+    assert not writer_free.is_set()  # every put returned while the writer was stuck: none waited for it
     assert accepted == [True] * 4 + [False] * 6
     disk_free.set()
     summary = recorder.close()
