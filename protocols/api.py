@@ -181,12 +181,16 @@ class CommonParams:
     """Simulation only: scene seed of the first trial (each trial adds its index)."""
 
 
-def _field_types(params_type: type) -> dict[str, Any]:
-    return typing.get_type_hints(params_type)
-
-
 def _parse_value(key: str, text: str, kind: Any) -> Any:
-    """``--set key=text`` as the parameter's type; RigError naming the key otherwise."""
+    """``--set key=text`` as the parameter's type; RigError naming the key otherwise.
+
+    Hand-written on purpose: parameters are only int, float, bool, str and tuples of those, and
+    the rules are the rig's own: ``1.0`` is not an integer, nan and inf are not numbers, a bool
+    is one of six words, a tuple is comma-separated. pydantic (in the venv only as dash's
+    dependency) takes ``1.0`` as an integer, nan and inf as numbers, ``on``/``t``/``y`` as bools and
+    splits no commas; ``ast.literal_eval`` knows no ``true``/``yes``. Either needs as much code
+    around it as this to keep the rules and the one-line messages.
+    """
     origin = typing.get_origin(kind)
     try:
         if origin is tuple:
@@ -226,7 +230,7 @@ def parse_overrides(pairs: Sequence[str]) -> dict[str, str]:
 
 def apply_overrides(params: Any, overrides: dict[str, Any], protocol: str) -> Any:
     """A copy of ``params`` with overrides (text from ``--set`` or typed values) applied and checked."""
-    types = _field_types(type(params))
+    types = typing.get_type_hints(type(params))
     changes: dict[str, Any] = {}
     for key, value in overrides.items():
         if key not in types:
