@@ -32,6 +32,20 @@ def _normalised(x: np.ndarray) -> np.ndarray:
     return (x - np.mean(x)) / spread if spread > 0 else x - np.mean(x)
 
 
+def _legend_and_grid(ax: Any) -> None:
+    """A panel of a time-series figure: its legend top right, a light grid."""
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+
+
+def _save_over_time(fig: Any, axes: Any, title: str, path: Path) -> Path:
+    """Finish a figure of panels over one time axis: label it below the last panel, title, write."""
+    axes[-1].set_xlabel("time since the first depth frame (s)")
+    fig.suptitle(title, fontsize=11)
+    fig.savefig(path)
+    return path
+
+
 def fig8_waveform(entry: TrialEntry, path: Path) -> Path:
     """Fig. 8/12: both band-passed signals normalised, the LiDAR shifted by the measured lag."""
     assert entry.series is not None and entry.series.pairs
@@ -50,12 +64,8 @@ def fig8_waveform(entry: TrialEntry, path: Path) -> Path:
         ax.set_title(f"LiDAR target {pair.lidar_target} ↔ UWB reflector {pair.uwb_target} at "
                      f"{fmt(pair.metrics.get('uwb_range_m'))} m: waveform r = {fmt(scores.get('waveform_r'), 3)}, "
                      f"lag {fmt(scores.get('lag_s'), 2)} s", fontsize=9)
-        ax.legend(loc="upper right", fontsize=8)
-        ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("time since the first depth frame (s)")
-    fig.suptitle(f"Respiration, LiDAR vs UWB — {entry.title()}", fontsize=11)
-    fig.savefig(path)
-    return path
+        _legend_and_grid(ax)
+    return _save_over_time(fig, axes, f"Respiration, LiDAR vs UWB — {entry.title()}", path)
 
 
 def fig6_translations(entry: TrialEntry, path: Path) -> Path:
@@ -70,20 +80,15 @@ def fig6_translations(entry: TrialEntry, path: Path) -> Path:
         top.plot(target.t_s, target.micp_z_m * 1e3, color="tab:green", lw=1.0, ls="--", label="MICP oo'·z (RoI weight 0.2)")
         top.set_ylabel("translation z (mm)")
         top.set_title(f"target {target.target}: ICP and MICP translation along the optical axis", fontsize=9)
-        top.legend(loc="upper right", fontsize=8)
-        top.grid(alpha=0.3)
+        _legend_and_grid(top)
         bottom.plot(target.t_s, (target.icp_z_m - target.micp_z_m) * 1e3, color="tab:purple", lw=0.9, alpha=0.6,
                     label="ICP − MICP, raw")
         bottom.plot(target.respiration_t_s, target.respiration_m * 1e3, color="black", lw=1.3,
                     label="ICP − MICP, band-passed y(t)")
         bottom.set_ylabel("difference (mm)")
         bottom.set_title(f"target {target.target}: respiration y(t) (eq. 4, signed)", fontsize=9)
-        bottom.legend(loc="upper right", fontsize=8)
-        bottom.grid(alpha=0.3)
-    axes[-1].set_xlabel("time since the first depth frame (s)")
-    fig.suptitle(f"Device motion elimination — {entry.title()}", fontsize=11)
-    fig.savefig(path)
-    return path
+        _legend_and_grid(bottom)
+    return _save_over_time(fig, axes, f"Device motion elimination — {entry.title()}", path)
 
 
 def _scored_pairs(entries: list[TrialEntry]) -> list[tuple[TrialEntry, dict[str, Any]]]:
