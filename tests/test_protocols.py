@@ -185,10 +185,18 @@ def _events(path: Path) -> list[str]:
         return [m.message for _s, _c, _m, m in reader.iter_decoded_messages(topics=["/rig/events"])]
 
 
-def _assert_scored_sensibly(scores: dict) -> None:
+def _scene_rate_bpm(path: Path) -> float:
+    """The simulated person's mean breathing rate, from the scene a simulated recording carries."""
+    (person,) = recording.read_info(path).metadata["scene"]["people"]
+    return float(person["breathing"]["rate_bpm"])
+
+
+def _assert_scored_sensibly(scores: dict, true_rate_bpm: float) -> None:
     (pair,) = scores["pairs"]
     assert scores["overlap_s"] >= 20.0
-    assert 6.0 < pair["uwb_rate_bpm"] < 30.0
+    # 20 s hold ~5 breaths whose lengths vary by 8 % each (drivers/sim/breathing.py): their rate is the
+    # scene's mean ± ~4 % (1 sigma); seed 1's first trial measures 13.8 against 15. 20 % is ~5 sigma.
+    assert abs(pair["uwb_rate_bpm"] - true_rate_bpm) < 0.2 * true_rate_bpm, (pair, true_rate_bpm)
     assert pair["rate_error_bpm"] < 2.0, pair
     assert abs(pair["lidar_rate_bpm"] - pair["uwb_rate_bpm"]) < 2.0, pair
 
@@ -206,7 +214,7 @@ def test_finished_trial_is_recorded_catalogued_and_scored(interrupted) -> None:
     assert info.metadata["outcome"]["status"] == "complete"
     assert info.topics["/lidar/depth"] > 100 and info.topics["/uwb/baseband"] > 300 and info.topics["/robot/telemetry"] > 100
     assert path.with_name("speed_0.score.json").exists()
-    _assert_scored_sensibly(trial.scores)
+    _assert_scored_sensibly(trial.scores, _scene_rate_bpm(path))
     assert archive.verify(session_id) == []
 
 
@@ -251,7 +259,8 @@ def test_resume_skips_the_finished_trial_and_retries_the_aborted_one(interrupted
     assert trials["speed_0"].sha256 == before.sha256 and trials["speed_0"].added_at == before.added_at
     assert trials["speed_10"].status == "aborted" and trials["speed_10-2"].status == "complete"
     assert result.trials[1].path == archive.trial_path(trials["speed_10-2"])
-    _assert_scored_sensibly(trials["speed_10-2"].scores)
+    speed_10 = archive.trial_path(trials["speed_10-2"])
+    _assert_scored_sensibly(trials["speed_10-2"].scores, _scene_rate_bpm(speed_10))
     assert trials["speed_10-2"].conditions["speed_m_s"] == 0.10
 
 
@@ -338,7 +347,7 @@ def test_the_lab_device_set_over_simulator_places_records_what_sim_records(inter
     assert lab_info.metadata["rig"]["name"] == "lab-under-test" and sim_info.metadata["rig"]["name"] == "sim"
     assert lab_info.metadata["rig"]["geometry"] == sim_info.metadata["rig"]["geometry"]
     # The same scene (seed 1, the trial's people) behind both: the same reference, and the LiDAR agrees with it.
-    _assert_scored_sensibly(lab.scores)
+    _assert_scored_sensibly(lab.scores, _scene_rate_bpm(sim_archive.trial_path(sim)))
     lab_pair, sim_pair = lab.scores["pairs"][0], sim.scores["pairs"][0]
     assert abs(lab_pair["uwb_rate_bpm"] - sim_pair["uwb_rate_bpm"]) < 0.3, (lab_pair, sim_pair)
     assert abs(lab_pair["lidar_rate_bpm"] - sim_pair["lidar_rate_bpm"]) < 1.0, (lab_pair, sim_pair)
