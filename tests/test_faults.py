@@ -253,3 +253,13 @@ def test_reading_commands_never_create_an_archive_where_a_typo_points(tmp_path: 
     afile.write_text("x")
     assert cli.main(["sessions", "list", "--root", str(afile)]) == 2
     assert "is a file, not an archive folder" in _one_line_error(capsys)
+
+
+def test_a_report_into_an_unwritable_folder_is_one_line(tmp_path: Path, capsys, monkeypatch) -> None:
+    root = tmp_path / "rec"
+    with Archive(root) as arch:
+        session = arch.create_session("P07", "seated")
+    assert cli.main(["report", session.id, "--root", str(root), "-o", "/proc/report"]) == 2
+    assert "/proc/report: cannot write the report there" in _one_line_error(capsys)
+    assert cli.main(["report", session.id, "--root", str(tmp_path / "nowhere")]) == 2
+    assert "no archive" in _one_line_error(capsys) and not (tmp_path / "nowhere").exists()

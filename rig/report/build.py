@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -39,10 +40,15 @@ def build_report(session_id: str, root: str | Path | None = None, output: str | 
     archive_root = Path(root) if root is not None else default_root()
     if not (archive_root / CATALOG_NAME).is_file():
         raise RigError(f"session {session_id!r}: no archive catalog at {archive_root / CATALOG_NAME}")
-    with Archive(archive_root) as archive:
+    with Archive(archive_root, create=False) as archive:
         session = archive.session(session_id)
         out = Path(output) if output is not None else archive.session_dir(session) / REPORT_DIR_NAME
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / ".write-test").touch()
+            (out / ".write-test").unlink()
+        except OSError as exc:
+            raise RigError(f"{out}: cannot write the report there ({exc.strerror or exc}); give -o another folder") from None
         entries = [collect_trial(archive, session, t, config, out / "cache", refresh)
                    for t in archive.trials(session.id)]
     title = f"{session.participant} · {session.protocol} · {session.date}"
@@ -69,7 +75,9 @@ def build_report(session_id: str, root: str | Path | None = None, output: str | 
                         table1_segmentation(segmentation, out / "table1_segmentation.png", title)))
     remove_stale_figures(out, {path for _, path in figures})
     page = out / "index.html"
-    page.write_text(render_html(session, entries, figures, segmentation, ba[1] if ba else None), encoding="utf-8")
+    partial = out / f".index.html.partial-{os.getpid()}"  # a killed report never leaves half a page
+    partial.write_text(render_html(session, entries, figures, segmentation, ba[1] if ba else None), encoding="utf-8")
+    os.replace(partial, page)
     return page
 
 
