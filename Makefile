@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 RIG    := $(VENV)/bin/rig
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup model demo test test-slow test-hardware bench clean
+.PHONY: setup model demo test test-slow test-hardware bench clean proto
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +27,12 @@ model: $(STAMP)
 
 demo: model
 	$(RIG) demo
+
+# The rig's own protobuf messages: regenerate the committed _pb2 modules after editing a .proto
+# (grpcio-tools' bundled protoc; the rig machines have no protoc, so the output is committed).
+PROTO_DIR := rig/format/proto
+proto: $(STAMP)
+	cd $(PROTO_DIR) && $(abspath $(PY)) -m grpc_tools.protoc -I. --python_out=. lidar_rig/*.proto
 
 test: model
 	$(PY) -m pytest -m "not slow and not hardware" -q

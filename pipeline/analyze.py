@@ -27,6 +27,7 @@ from pipeline.roi import RoiSpec, select_roi
 from pipeline.segmentation import (InstanceTracker, PersonInstance, SegmentationConfig, person_mask, segment_probability,
                                    split_instances)
 from rig.errors import RigError
+from rig.format import topics
 from rig.recording import DepthFrame
 
 log = logging.getLogger(__name__)
@@ -425,4 +426,4 @@ def frames_from(path: Path) -> tuple[Iterable[DepthFrame], int | None]:
         capture = read_capture(path)
         return iter_strayscanner_frames(capture), len(capture.frame_ids)
     info = recording.read_info(path)
-    return recording.iter_depth_frames(path), info.topics.get(recording.TOPIC_DEPTH)
+    return recording.iter_depth_frames(path), info.topics.get(topics.DEPTH)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -205,18 +204,6 @@ def respiration_from_baseband(
             )
         )
     return results
-
-
-def respiration_from_frames(frames: Sequence, config: UwbConfig | None = None) -> list[UwbRespiration]:
-    """Same as :func:`respiration_from_baseband` for driver ``X4Frame`` objects (device-clock times)."""
-    if not frames:
-        raise RigError("no frames")
-    shapes = {f.baseband.shape for f in frames}
-    if len(shapes) != 1:
-        raise RigError(f"frames have different bin counts {sorted(shapes)}: the frame area changed mid-record")
-    times = np.array([f.device_time_s for f in frames])
-    baseband = np.stack([f.baseband for f in frames])
-    return respiration_from_baseband(times, baseband, frames[0].range_m, frames[0].carrier_hz, config)
 
 
 # --- benchmark: rig bench uwb -----------------------------------------------------------

@@ -20,9 +20,9 @@ import numpy as np
 
 from protocols.api import CommonParams, Person, RigAPI, TrialConditions, standard_trial
 from rig.errors import RigError
+from rig.format import topics
 
 DESCRIPTION = "masks from raw depth, CLAHE depth and colour (reference) at 1–4 m, Table I metrics (paper III.E)"
-TOPIC_COLOR = "/lidar/color"
 REL_ERROR_LIMIT_PCT = 5.0
 
 
@@ -62,10 +62,10 @@ def paired_frames(path: Path, count: int) -> list[tuple[np.ndarray, np.ndarray]]
     colour: dict[int, np.ndarray] = {}
     with open(path, "rb") as stream:
         reader = make_reader(stream, decoder_factories=recording.decoders())
-        for _schema, _channel, message, img in reader.iter_decoded_messages(topics=[TOPIC_COLOR]):
+        for _schema, _channel, message, img in reader.iter_decoded_messages(topics=[topics.COLOR]):
             colour[message.log_time] = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width, 3)
     if not colour:
-        raise RigError(f"{path}: no colour frames on {TOPIC_COLOR}; the segmentation protocol records colour")
+        raise RigError(f"{path}: no colour frames on {topics.COLOR}; the segmentation protocol records colour")
     depth = [f for f in recording.iter_depth_frames(path, with_truth=False) if f.stamp_ns in colour]
     if not depth:
         raise RigError(f"{path}: no depth frame has a colour frame of the same capture")

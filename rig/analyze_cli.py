@@ -12,6 +12,7 @@ from pipeline.analyze import AnalysisResult, PipelineConfig, analyze_frames, fra
 from pipeline.roi import RoiSpec
 from rig import recording
 from rig.errors import RigError
+from rig.format import topics
 from rig.progress import progress_bar
 
 
@@ -29,17 +30,16 @@ def write_outputs(result: AnalysisResult, output: Path) -> None:
     with recording.RecordingWriter(output) as writer:
         writer.add_metadata("analysis", {"targets": len(result.targets), "frames": result.frames})
         for target in result.targets:
-            topic = f"/pipeline/target{target.id}"
             for t, icp, micp in zip(target.t_s, target.icp_translation, target.micp_translation):
                 stamp = int(round(t * 1e9))
-                writer.write_json(f"{topic}/translation", {
+                writer.write_json(topics.pipeline_output(target.id, "translation"), {
                     "t_s": float(t), "icp_m": icp.tolist(), "micp_m": micp.tolist(),
                     "icp_minus_micp_z_mm": float((icp[2] - micp[2]) * 1e3)}, stamp)
             for t, y in zip(target.micp.t_s, target.micp.signal_m):
-                writer.write_json(f"{topic}/respiration", {"t_s": float(t), "signal_mm": float(y * 1e3)},
+                writer.write_json(topics.pipeline_output(target.id, "respiration"), {"t_s": float(t), "signal_mm": float(y * 1e3)},
                                   int(round(t * 1e9)))
             for t, bpm in target.micp.rate_series:
-                writer.write_json(f"{topic}/rate", {"t_s": t, "rate_bpm": bpm}, int(round(t * 1e9)))
+                writer.write_json(topics.pipeline_output(target.id, "rate"), {"t_s": t, "rate_bpm": bpm}, int(round(t * 1e9)))
 
 
 def _fmt(value: float | None) -> str:

@@ -1,4 +1,7 @@
-"""The rig's one recording format: MCAP with Foxglove schemas (see docs/recording-format.md).
+"""The writer and reader of the rig's recording format: MCAP with Foxglove schemas.
+
+The format itself (topics, schemas, message types, metadata keys) is owned by
+:mod:`rig.format`; this module only writes and reads it (docs/recording-format.md).
 
 Depth frames are ``foxglove.RawImage`` (16UC1, depth unit in the channel
 metadata), intrinsics ``foxglove.CameraCalibration``, the device pose a
@@ -22,9 +25,6 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
-from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
-from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.exceptions import McapError
@@ -32,19 +32,11 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import register_schema
+from scipy.spatial.transform import Rotation
 
 from rig.errors import RigError
-
-FORMAT_VERSION = "1"
-PROFILE = "lidar-rig"
-
-TOPIC_DEPTH = "/lidar/depth"
-TOPIC_CALIBRATION = "/lidar/calibration"
-TOPIC_TF = "/tf"
-TOPIC_TRUTH = "/sim/truth"
-TOPIC_INSTANCES = "/sim/instances"
-FRAME_WORLD = "world"
-FRAME_LIDAR = "lidar"
+from rig.format import FRAME_LIDAR, FRAME_WORLD, META_DEPTH_UNIT, META_SENSOR, PROFILE, topics
+from rig.format.messages import CameraCalibration, FrameTransform, RawImage
 
 # Chunks of ~1 MiB hold ~2 s of 320×240 depth after zstd: small enough that a killed
 # writer loses little, large enough to compress well.
@@ -72,32 +64,14 @@ def _timestamp(ns: int) -> Timestamp:
 
 
 def _quaternion_xyzw(rotation: np.ndarray) -> tuple[float, float, float, float]:
-    """Rotation matrix → unit quaternion (x, y, z, w), numerically stable branch."""
-    m = rotation
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
+    """Rotation matrix → unit quaternion (x, y, z, w), w ≥ 0 (the sign Foxglove and older files use)."""
+    x, y, z, w = Rotation.from_matrix(rotation).as_quat(canonical=True)
     return float(x), float(y), float(z), float(w)
 
 
 def _matrix_from_quaternion(x: float, y: float, z: float, w: float) -> np.ndarray:
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """Unit quaternion (x, y, z, w) → rotation matrix; ValueError for a zero quaternion."""
+    return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
 class RecordingWriter:
@@ -174,7 +148,7 @@ class RecordingWriter:
 
     # -- typed streams --------------------------------------------------------------------------
     def write_depth(self, depth_raw: np.ndarray, depth_unit_m: float, stamp_ns: int, device_time_ns: int | None = None,
-                    frame_id: str = FRAME_LIDAR, sensor: str = "", topic: str = TOPIC_DEPTH) -> None:
+                    frame_id: str = FRAME_LIDAR, sensor: str = "", topic: str = topics.DEPTH) -> None:
         """One uint16 depth image; ``stamp_ns`` is the capture time on the host timeline,
         ``device_time_ns`` the camera's own timestamp of it (default: the same)."""
         if depth_raw.dtype != np.uint16 or depth_raw.ndim != 2:
@@ -184,11 +158,11 @@ class RecordingWriter:
             timestamp=_timestamp(stamp_ns), frame_id=frame_id, width=w, height=h, encoding="16UC1",
             step=2 * w, data=np.ascontiguousarray(depth_raw).astype("<u2").tobytes(),
         )
-        meta = {"depth_unit_m": repr(float(depth_unit_m)), "sensor": sensor}
+        meta = {META_DEPTH_UNIT: repr(float(depth_unit_m)), META_SENSOR: sensor}
         self.write_proto(topic, msg, stamp_ns, stamp_ns if device_time_ns is None else device_time_ns, metadata=meta)
 
     def write_calibration(self, intrinsics: np.ndarray, width: int, height: int, stamp_ns: int,
-                          frame_id: str = FRAME_LIDAR, topic: str = TOPIC_CALIBRATION,
+                          frame_id: str = FRAME_LIDAR, topic: str = topics.CALIBRATION,
                           distortion_model: str = "plumb_bob", distortion: list[float] | None = None) -> None:
         k = np.asarray(intrinsics, float)
         p = np.hstack([k, np.zeros((3, 1))])
@@ -200,7 +174,7 @@ class RecordingWriter:
         self.write_proto(topic, msg, stamp_ns, stamp_ns)
 
     def write_pose(self, world_from_device: np.ndarray, stamp_ns: int, parent: str = FRAME_WORLD,
-                   child: str = FRAME_LIDAR, topic: str = TOPIC_TF) -> None:
+                   child: str = FRAME_LIDAR, topic: str = topics.TF) -> None:
         x, y, z, w = _quaternion_xyzw(world_from_device[:3, :3])
         msg = FrameTransform(timestamp=_timestamp(stamp_ns), parent_frame_id=parent, child_frame_id=child)
         t = world_from_device[:3, 3]
@@ -208,7 +182,7 @@ class RecordingWriter:
         msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w = x, y, z, w
         self.write_proto(topic, msg, stamp_ns, stamp_ns)
 
-    def write_labels(self, labels: np.ndarray, stamp_ns: int, topic: str = TOPIC_INSTANCES) -> None:
+    def write_labels(self, labels: np.ndarray, stamp_ns: int, topic: str = topics.INSTANCES) -> None:
         """A uint8 label image (0 background, i + 1 person i)."""
         h, w = labels.shape
         msg = RawImage(timestamp=_timestamp(stamp_ns), frame_id=FRAME_LIDAR, width=w, height=h, encoding="mono8",
@@ -292,8 +266,8 @@ def read_info(path: str | Path) -> RecordingInfo:
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
         for cid, ch in summary.channels.items():
             info.topics[ch.topic] = counts.get(cid, 0)
-            if ch.topic == TOPIC_DEPTH and "depth_unit_m" in ch.metadata:
-                info.depth_unit_m = float(ch.metadata["depth_unit_m"])
+            if ch.topic == topics.DEPTH and META_DEPTH_UNIT in ch.metadata:
+                info.depth_unit_m = float(ch.metadata[META_DEPTH_UNIT])
         return info
 
 
@@ -329,10 +303,10 @@ def iter_depth_frames(path: str | Path, with_truth: bool = True) -> Iterator[Dep
     """
     path = Path(path)
     info = read_info(path)
-    if not info.topics.get(TOPIC_DEPTH):
-        raise RigError(f"{path}: no depth frames (topic {TOPIC_DEPTH} missing or empty)")
+    if not info.topics.get(topics.DEPTH):
+        raise RigError(f"{path}: no depth frames (topic {topics.DEPTH} missing or empty)")
     unit = info.depth_unit_m or 0.001
-    topics = [TOPIC_DEPTH, TOPIC_CALIBRATION, TOPIC_TF] + ([TOPIC_TRUTH, TOPIC_INSTANCES] if with_truth else [])
+    wanted = [topics.DEPTH, topics.CALIBRATION, topics.TF] + ([topics.TRUTH, topics.INSTANCES] if with_truth else [])
     intrinsics: np.ndarray | None = None
     pose: np.ndarray | None = None
     pending: dict[int, dict[str, Any]] = {}
@@ -341,24 +315,27 @@ def iter_depth_frames(path: str | Path, with_truth: bool = True) -> Iterator[Dep
         reader = make_reader(stream, decoder_factories=decoders())
         try:
             # File order: the writer puts each frame's calibration, pose and truth before its depth.
-            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=False):
+            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=wanted, log_time_order=False):
                 topic = channel.topic
-                if topic == TOPIC_CALIBRATION:
+                if topic == topics.CALIBRATION:
                     intrinsics = np.asarray(decoded.K, float).reshape(3, 3)
-                elif topic == TOPIC_TF:
+                elif topic == topics.TF:
                     pose = np.eye(4)
                     r = decoded.rotation
-                    pose[:3, :3] = _matrix_from_quaternion(r.x, r.y, r.z, r.w)
+                    try:
+                        pose[:3, :3] = _matrix_from_quaternion(r.x, r.y, r.z, r.w)
+                    except ValueError as exc:
+                        raise RigError(f"{path}: {topic} before depth frame {index}: {exc}") from exc
                     pose[:3, 3] = [decoded.translation.x, decoded.translation.y, decoded.translation.z]
-                elif topic == TOPIC_TRUTH:
+                elif topic == topics.TRUTH:
                     pending.setdefault(message.log_time, {})["truth"] = decoded
-                elif topic == TOPIC_INSTANCES:
+                elif topic == topics.INSTANCES:
                     pending.setdefault(message.log_time, {})["instances"] = np.frombuffer(
                         decoded.data, np.uint8).reshape(decoded.height, decoded.width)
-                elif topic == TOPIC_DEPTH:
+                elif topic == topics.DEPTH:
                     where = f"{path}: depth frame {index}"
                     if intrinsics is None:
-                        raise RigError(f"{where}: no camera calibration before it (topic {TOPIC_CALIBRATION})")
+                        raise RigError(f"{where}: no camera calibration before it (topic {topics.CALIBRATION})")
                     extra = pending.pop(message.log_time, {})
                     yield DepthFrame(
                         index=index, stamp_ns=_stamp_ns(decoded.timestamp), depth_m=_decode_depth(decoded, unit, where),

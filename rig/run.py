@@ -53,6 +53,7 @@ from rig.archive import Archive, validate_pseudonym
 from rig.console import OperatorConsole
 from rig.device_set import DeviceSet, LabDeviceSet
 from rig.errors import RigError
+from rig.format import topics
 from rig.interrupts import OperatorAbort, deferred_interrupts, reason_of, sigterm_as_abort
 from rig.record.motion import ProfileTask
 from rig.record.session import RecordingSession, SessionConfig
@@ -296,8 +297,8 @@ class LiveRig:
         result = TrialResult(trial.conditions.name, trial.conditions.to_json(), status, summary.path,
                              error=reason, dropped=sum(summary.dropped.values()))
         seconds = max(summary.seconds, 1e-3)
-        result.lidar_hz = summary.messages.get("/lidar/depth", 0) / seconds
-        result.uwb_hz = summary.messages.get("/uwb/baseband", 0) / seconds
+        result.lidar_hz = summary.messages.get(topics.DEPTH, 0) / seconds
+        result.uwb_hz = summary.messages.get(topics.UWB_BASEBAND, 0) / seconds
         if not summary.path.exists():
             return result
         try:

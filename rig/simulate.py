@@ -20,6 +20,7 @@ from drivers.sim.sensors import SENSORS, SensorModel
 from rig import recording
 from rig.errors import RigError
 from rig.progress import progress_bar
+from rig.format import FORMAT_VERSION, topics
 from rig.recording import DepthFrame
 from rig.version import software_version
 
@@ -94,7 +95,7 @@ def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None =
             "truth_mean_rate_bpm": [p.breathing.mean_rate_bpm(0.0, n_frames / trial.rate_hz) for p in scene.people],
         })
         writer.add_metadata("scene", scene_metadata(scene))
-        writer.add_metadata("software", {"lidar_rig": software_version(), "format_version": recording.FORMAT_VERSION})
+        writer.add_metadata("software", {"lidar_rig": software_version(), "format_version": FORMAT_VERSION})
         with progress_bar(f"simulating {output.name}", n_frames, enabled=show_progress) as advance:
             for k in range(n_frames):
                 t = k / trial.rate_hz
@@ -103,7 +104,7 @@ def simulate_to_mcap(trial: SimulatedTrial, output: Path, start_ns: int | None =
                 if k % max(int(trial.rate_hz), 1) == 0:
                     writer.write_calibration(sensor.intrinsics, sensor.width, sensor.height, stamp)
                 writer.write_pose(frame.world_from_device, stamp)
-                writer.write_json(recording.TOPIC_TRUTH, {
+                writer.write_json(topics.TRUTH, {
                     "t_s": t, "device_z_m": float(frame.world_from_device[2, 3]), "people": frame.truth,
                 }, stamp)
                 writer.write_labels(frame.instances, stamp)

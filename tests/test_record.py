@@ -24,7 +24,9 @@ from mcap.reader import make_reader
 
 from rig import cli
 from rig.errors import RigError
-from rig.record.recorder import TOPIC_EVENTS, TOPIC_STATS, Recorder, RecorderConfig
+from rig.format.topics import EVENTS as TOPIC_EVENTS
+from rig.format.topics import STATS as TOPIC_STATS
+from rig.record.recorder import Recorder, RecorderConfig
 from rig.record.recover import read_sync_records, recover
 from rig.record.free_running import FreeRunning, record_free_running
 from rig.sim_device_set import SimulatedDeviceSet

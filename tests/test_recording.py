@@ -5,6 +5,7 @@ import pytest
 
 from rig import recording
 from rig.errors import RigError
+from rig.format import topics
 from rig.simulate import SimulatedTrial, simulate_to_mcap
 
 
@@ -18,8 +19,8 @@ def short_recording(tmp_path_factory):
 
 def test_simulated_recording_has_foxglove_topics_and_trial_metadata(short_recording):
     info = recording.read_info(short_recording)
-    assert info.topics[recording.TOPIC_DEPTH] == 10
-    assert info.topics[recording.TOPIC_TF] == 10 and info.topics[recording.TOPIC_TRUTH] == 10
+    assert info.topics[topics.DEPTH] == 10
+    assert info.topics[topics.TF] == 10 and info.topics[topics.TRUTH] == 10
     assert info.depth_unit_m == pytest.approx(0.00025)
     trial = info.metadata["trial"]
     assert trial["sensor"] == "l515" and trial["speed_m_s"] == 0.2 and len(trial["truth_mean_rate_bpm"]) == 1

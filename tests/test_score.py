@@ -5,13 +5,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
 
 from rig import recording
 from rig.archive import Archive
 from rig.cli import main
 from rig.errors import RigError
-from rig.score import (TOPIC_UWB, add_simulated_uwb, associate_targets, bland_altman, lagged_correlation,
+from rig.format import topics
+from rig.format.messages import UwbBasebandFrame
+from rig.score import (add_simulated_uwb, associate_targets, bland_altman, lagged_correlation,
                        read_uwb_stream, score_recording)
 from rig.simulate import SimulatedTrial, simulate_to_mcap
 
@@ -75,56 +77,51 @@ def test_a_recording_without_uwb_is_refused(lidar_only, capsys):
     assert capsys.readouterr().err.count("\n") == 1
 
 
-def _uwb_proto_class():
-    """``lidar_rig.UwbBasebandFrame`` as the recorder declares it (built here from its field list)."""
-    fd = descriptor_pb2.FileDescriptorProto(name="lidar_rig_uwb_test.proto", package="lidar_rig", syntax="proto3",
-                                            dependency=["google/protobuf/timestamp.proto"])
-    m = fd.message_type.add(name="UwbBasebandFrame")
-    F = descriptor_pb2.FieldDescriptorProto
-    fields = [("timestamp", F.TYPE_MESSAGE, F.LABEL_OPTIONAL), ("frame_counter", F.TYPE_UINT32, F.LABEL_OPTIONAL),
-              ("range_offset_m", F.TYPE_FLOAT, F.LABEL_OPTIONAL), ("bin_length_m", F.TYPE_FLOAT, F.LABEL_OPTIONAL),
-              ("carrier_hz", F.TYPE_DOUBLE, F.LABEL_OPTIONAL), ("sampling_hz", F.TYPE_DOUBLE, F.LABEL_OPTIONAL),
-              ("i", F.TYPE_FLOAT, F.LABEL_REPEATED), ("q", F.TYPE_FLOAT, F.LABEL_REPEATED),
-              ("device_time_us", F.TYPE_UINT64, F.LABEL_OPTIONAL)]
-    for number, (name, kind, label) in enumerate(fields, 1):
-        f = m.field.add(name=name, number=number, type=kind, label=label)
-        if kind == F.TYPE_MESSAGE:
-            f.type_name = ".google.protobuf.Timestamp"
-    pool = descriptor_pool.DescriptorPool()
-    from google.protobuf import timestamp_pb2
-
-    pool.AddSerializedFile(timestamp_pb2.DESCRIPTOR.serialized_pb)
-    pool.Add(fd)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName("lidar_rig.UwbBasebandFrame"))
+def _uwb_fields(k: int, iq: np.ndarray) -> dict:
+    return dict(frame_counter=k, range_offset_m=0.4, bin_length_m=0.05, carrier_hz=7.29e9, sampling_hz=2.9e9,
+                i=iq.real.tolist(), q=iq.imag.tolist(), device_time_us=1000 * k)
 
 
-def test_protobuf_and_json_frames_read_the_same(tmp_path):
-    frame_class = _uwb_proto_class()
+def test_protobuf_frames_read_back(tmp_path):
     rng = np.random.default_rng(0)
     iq = (rng.standard_normal((4, 6)) + 1j * rng.standard_normal((4, 6))).astype(np.complex64)
-    for encoding in ("protobuf", "json"):
-        with recording.RecordingWriter(tmp_path / f"{encoding}.mcap") as writer:
-            for k in range(4):
-                fields = dict(frame_counter=k, range_offset_m=0.4, bin_length_m=0.05, carrier_hz=7.29e9,
-                              sampling_hz=2.9e9, i=iq[k].real.tolist(), q=iq[k].imag.tolist(), device_time_us=1000 * k)
-                stamp = START_NS + k * 58_000_000
-                if encoding == "protobuf":
-                    writer.write_proto(TOPIC_UWB, frame_class(**fields), stamp)
-                else:
-                    writer.write_json(TOPIC_UWB, fields, stamp)
-        stream = read_uwb_stream(tmp_path / f"{encoding}.mcap")
-        np.testing.assert_allclose(stream.baseband, iq, rtol=1e-6)
-        assert stream.log_time_ns[1] - stream.log_time_ns[0] == 58_000_000
-        assert stream.range_m[1] == pytest.approx(0.45, abs=1e-6) and stream.carrier_hz == pytest.approx(7.29e9)
-        assert stream.device_time_us.tolist() == [0, 1000, 2000, 3000]
+    with recording.RecordingWriter(tmp_path / "uwb.mcap") as writer:
+        for k in range(4):
+            writer.write_proto(topics.UWB_BASEBAND, UwbBasebandFrame(**_uwb_fields(k, iq[k])), START_NS + k * 58_000_000)
+    stream = read_uwb_stream(tmp_path / "uwb.mcap")
+    np.testing.assert_array_equal(stream.baseband, iq)
+    assert stream.log_time_ns[1] - stream.log_time_ns[0] == 58_000_000
+    assert stream.range_m[1] == pytest.approx(0.45, abs=1e-6) and stream.carrier_hz == pytest.approx(7.29e9)
+    assert stream.device_time_us.tolist() == [0, 1000, 2000, 3000]
+
+
+def test_json_uwb_frames_are_refused_naming_file_and_topic(tmp_path):
+    """The UWB simulator wrote JSON before it wrote the recorder's protobuf; such files are refused in one line."""
+    path = tmp_path / "old.mcap"
+    with recording.RecordingWriter(path) as writer:
+        writer.write_json(topics.UWB_BASEBAND, _uwb_fields(0, np.ones(3, np.complex64)), START_NS,
+                          schema={"title": "lidar_rig.UwbBasebandFrame", "type": "object"})
+    with pytest.raises(RigError, match=r"old\.mcap: /uwb/baseband is json 'lidar_rig.UwbBasebandFrame', not protobuf") as err:
+        read_uwb_stream(path)
+    assert "\n" not in str(err.value)
+
+
+def test_simulated_uwb_is_the_recorders_protobuf(with_uwb):
+    with open(with_uwb, "rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        (channel,) = [c for c in summary.channels.values() if c.topic == topics.UWB_BASEBAND]
+        assert channel.message_encoding == "protobuf"
+        assert summary.schemas[channel.schema_id].name == UwbBasebandFrame.DESCRIPTOR.full_name
 
 
 def test_a_bad_uwb_frame_is_named(tmp_path):
     path = tmp_path / "bad.mcap"
     with recording.RecordingWriter(path) as writer:
-        good = dict(range_offset_m=0.4, bin_length_m=0.05, carrier_hz=7.29e9, i=[0.1, 0.2], q=[0.0, 0.1])
-        writer.write_json(TOPIC_UWB, good, START_NS)
-        writer.write_json(TOPIC_UWB, {**good, "q": [0.0]}, START_NS + 1)
+        good = UwbBasebandFrame(range_offset_m=0.4, bin_length_m=0.05, carrier_hz=7.29e9, i=[0.1, 0.2], q=[0.0, 0.1])
+        writer.write_proto(topics.UWB_BASEBAND, good, START_NS)
+        writer.write_proto(topics.UWB_BASEBAND, UwbBasebandFrame(range_offset_m=0.4, bin_length_m=0.05,
+                                                                 carrier_hz=7.29e9, i=[0.1, 0.2], q=[0.0]), START_NS + 1)
     with pytest.raises(RigError, match=r"bad\.mcap: /uwb/baseband frame 1: field 'i' has 2 values and 'q' 1"):
         read_uwb_stream(path)
 

@@ -18,9 +18,9 @@ from mcap.reader import make_reader
 
 from rig import cli, recording
 from rig.errors import RigError
+from rig.format.topics import CONFIDENCE as TOPIC_CONFIDENCE
+from rig.format.topics import IMU as TOPIC_IMU
 from rig.importers.strayscanner import (
-    TOPIC_CONFIDENCE,
-    TOPIC_IMU,
     import_strayscanner,
     iter_strayscanner_frames,
     read_capture,

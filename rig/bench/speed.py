@@ -42,11 +42,12 @@ def bench_speed(args: argparse.Namespace) -> int:
     from pipeline.analyze import PipelineConfig, analyze_frames
     from pipeline.segmentation_model import PersonSegmenter
     from rig import recording
+    from rig.format import topics
     from rig.progress import progress_bar
 
     path = cached_trial(args.duration, args.seed)
     segmenter = PersonSegmenter()
-    frames = recording.read_info(path).topics[recording.TOPIC_DEPTH]
+    frames = recording.read_info(path).topics[topics.DEPTH]
     started = time.perf_counter()
     with progress_bar("bench speed", frames) as advance:
         result = analyze_frames(recording.iter_depth_frames(path, with_truth=False), PipelineConfig(baselines=False),

@@ -45,12 +45,13 @@ from typing import Any
 
 import cv2
 import numpy as np
-from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
 from scipy.spatial.transform import Rotation
 
 from rig import recording
 from rig.errors import RigError
+from rig.format import FORMAT_VERSION, FRAME_LIDAR, META_CONFIDENCE_LEVELS, schemas, topics
+from rig.format.messages import RawImage
 from rig.progress import progress_bar
 from rig.version import software_version
 
@@ -65,26 +66,11 @@ NOMINAL_RATE_HZ = 60.0
 QUATERNION_NORM_TOLERANCE = 1e-3
 """Stray writes float32 unit quaternions; a norm further from 1 than this is a damaged line."""
 
-TOPIC_CONFIDENCE = "/lidar/confidence"
-TOPIC_IMU = "/imu"
-
 ODOMETRY_COLUMNS = ("timestamp", "frame", "x", "y", "z", "qx", "qy", "qz", "qw")
 IMU_COLUMNS = ("timestamp", "a_x", "a_y", "a_z", "alpha_x", "alpha_y", "alpha_z")
 
 FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
 """180° about x: turns ARKit's y-up world into the rig's y-down, z-forward world (its own inverse)."""
-
-IMU_SCHEMA: dict[str, Any] = {
-    "title": "strayscanner.Imu",
-    "description": "Stray Scanner imu.csv sample in the iPhone's CoreMotion device frame "
-                   "(x right, y toward the top edge, z out of the screen); acceleration includes gravity.",
-    "type": "object",
-    "properties": {
-        "t_s": {"type": "number", "description": "device uptime, s"},
-        **{k: {"type": "number", "description": "m/s²"} for k in ("a_x", "a_y", "a_z")},
-        **{k: {"type": "number", "description": "rad/s"} for k in ("alpha_x", "alpha_y", "alpha_z")},
-    },
-}
 
 _FRAME_FILE = re.compile(r"^(\d+)\.png$")
 
@@ -472,10 +458,10 @@ def _write_confidence(writer: recording.RecordingWriter, confidence: np.ndarray,
     """ARKit confidence as mono8 (values 0/1/2, not scaled, so a reader gets the levels back)."""
     h, w = confidence.shape
     stamp = Timestamp(seconds=stamp_ns // 1_000_000_000, nanos=stamp_ns % 1_000_000_000)
-    msg = RawImage(timestamp=stamp, frame_id=recording.FRAME_LIDAR, width=w, height=h,
+    msg = RawImage(timestamp=stamp, frame_id=FRAME_LIDAR, width=w, height=h,
                    encoding="mono8", step=w, data=np.ascontiguousarray(confidence, np.uint8).tobytes())
-    writer.write_proto(TOPIC_CONFIDENCE, msg, stamp_ns, stamp_ns,
-                       metadata={"levels": "0 low, 1 medium, 2 high (ARConfidenceLevel)"})
+    writer.write_proto(topics.CONFIDENCE, msg, stamp_ns, stamp_ns,
+                       metadata={META_CONFIDENCE_LEVELS: "0 low, 1 medium, 2 high (ARConfidenceLevel)"})
 
 
 def _write_imu_until(writer: recording.RecordingWriter, imu: ImuSamples, start: int, until_ns: int | None) -> int:
@@ -484,7 +470,7 @@ def _write_imu_until(writer: recording.RecordingWriter, imu: ImuSamples, start: 
     for i in range(start, end):
         stamp = int(imu.stamps_ns[i])
         payload = {"t_s": stamp / 1e9, **dict(zip(IMU_COLUMNS[1:], imu.values[i].tolist()))}
-        writer.write_json(TOPIC_IMU, payload, stamp, schema=IMU_SCHEMA)
+        writer.write_json(topics.IMU, payload, stamp, schema=schemas.STRAYSCANNER_IMU)
     return max(end, start)
 
 
@@ -553,7 +539,7 @@ def import_strayscanner(folder: str | Path, output: str | Path, participant: str
                 raise RigError(f"{capture.folder}: every depth frame was unreadable ({len(capture.skipped)} skipped)")
             writer.add_metadata("trial", _trial_metadata(capture, written, min_confidence, participant))
             writer.add_metadata("software", {"lidar_rig": software_version(),
-                                             "format_version": recording.FORMAT_VERSION})
+                                             "format_version": FORMAT_VERSION})
     except (RigError, KeyboardInterrupt):
         output.unlink(missing_ok=True)
         raise
@@ -576,5 +562,5 @@ def cli_import_strayscanner(args: Any) -> int:
 __all__ = [
     "StrayCapture", "SkippedFrame", "ImportSummary", "ImuSamples", "read_capture", "read_imu", "read_odometry",
     "read_camera_matrix", "scale_intrinsics", "iter_strayscanner_frames", "import_strayscanner",
-    "cli_import_strayscanner", "FLIP_YZ", "TOPIC_CONFIDENCE", "TOPIC_IMU",
+    "cli_import_strayscanner", "FLIP_YZ",
 ]

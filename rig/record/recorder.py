@@ -29,33 +29,16 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from foxglove_schemas_protobuf.Log_pb2 import Log
-
-from rig import recording
 from rig.errors import RigError
+from rig.format import FORMAT_VERSION, schemas, topics
+from rig.format.messages import Log
 from rig.recording import RecordingWriter
 from rig.version import software_version
 
 log = logging.getLogger(__name__)
 
-TOPIC_STATS = "/rig/stats"
-TOPIC_EVENTS = "/rig/events"
-
 WriteOp = Callable[[RecordingWriter], None]
 """One deferred write, run on the writer thread (it may write several topics)."""
-
-_STATS_SCHEMA = {
-    "title": "lidar_rig.RecorderStats", "type": "object",
-    "properties": {
-        "elapsed_s": {"type": "number"},
-        "messages": {"type": "object", "additionalProperties": {"type": "integer"}},
-        "dropped": {"type": "object", "additionalProperties": {"type": "integer"}},
-        "late": {"type": "object", "additionalProperties": {"type": "integer"}},
-        "queue_depth": {"type": "object", "additionalProperties": {"type": "integer"}},
-        "bytes_written": {"type": "integer"},
-        "devices": {"type": "object"},
-    },
-}
 
 LOG_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR, "fatal": Log.FATAL}
 
@@ -258,7 +241,7 @@ class Recorder:
         self.accepting = True
         self._thread = threading.Thread(target=self._run, name="rig-recorder-writer", daemon=True)
         self._thread.start()
-        self.add_metadata("software", {"lidar_rig": software_version(), "format_version": recording.FORMAT_VERSION,
+        self.add_metadata("software", {"lidar_rig": software_version(), "format_version": FORMAT_VERSION,
                                        "recorder": "rig.record"})
         return self
 
@@ -281,7 +264,7 @@ class Recorder:
         stamp = self.now_ns() if stamp_ns is None else stamp_ns
         msg = Log(level=LOG_LEVELS.get(level, Log.INFO), message=message, name=name)
         msg.timestamp.seconds, msg.timestamp.nanos = divmod(stamp, 1_000_000_000)
-        self._control.put(TOPIC_EVENTS, stamp, lambda w: w.write_proto(TOPIC_EVENTS, msg, stamp))
+        self._control.put(topics.EVENTS, stamp, lambda w: w.write_proto(topics.EVENTS, msg, stamp))
 
     def _locked_write(self, op: WriteOp, what: str) -> None:
         if self._writer is None or self.error is not None:
@@ -388,7 +371,7 @@ class Recorder:
         stamp = self.now_ns()
         payload = self.stats()
         with self._write_lock:
-            self._writer.write_json(TOPIC_STATS, payload, stamp, schema=_STATS_SCHEMA)
+            self._writer.write_json(topics.STATS, payload, stamp, schema=schemas.RECORDER_STATS)
 
     def _bytes_written(self) -> int:
         try:

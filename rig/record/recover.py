@@ -26,9 +26,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from rig.errors import RigError
-from rig.recording import PROFILE, _open
-
-CLOCK_PREFIX = "/clock/"
+from rig.format import META_CLOCK_CONFIG, PROFILE, topics
+from rig.recording import _open
 
 
 @dataclass
@@ -240,15 +239,15 @@ def read_sync_records(path: str | Path) -> dict[str, Any]:
     with _open(path) as stream:
         try:
             for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=False):
-                if not channel.topic.startswith(CLOCK_PREFIX):
+                device = topics.clock_device(channel.topic)
+                if device is None:
                     continue
-                device = channel.topic[len(CLOCK_PREFIX):]
                 if device not in configs:
-                    configs[device] = _loads(channel.metadata.get("config", "null"))
+                    configs[device] = _loads(channel.metadata.get(META_CLOCK_CONFIG, "null"))
                 samples[device].append(json.loads(message.data))
         except McapError as exc:
             raise RigError(f"{path}: corrupt MCAP while reading clock samples ({exc}); try `rig recover`") from None
-    return {d: SyncRecord.from_dict({"config": configs[d], "samples": samples[d]}, where=f"{path}:/clock/{d}")
+    return {d: SyncRecord.from_dict({"config": configs[d], "samples": samples[d]}, where=f"{path}:{topics.clock(d)}")
             for d in configs}
 
 

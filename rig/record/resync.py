@@ -21,19 +21,9 @@ from mcap.writer import CompressionType, Writer
 
 from rig.clock import resync
 from rig.errors import RigError
-from rig.record.recover import CLOCK_PREFIX, read_sync_records
-from rig.recording import PROFILE, TOPIC_CALIBRATION, TOPIC_DEPTH, TOPIC_TF
-
-# Topics whose publish_time is the device's own clock, by device.
-DEVICE_STAMPED: dict[str, str] = {
-    TOPIC_DEPTH: "l515",
-    "/lidar/color": "l515",
-    "/uwb/baseband": "x4m05",
-    "/uwb/respiration": "x4m05",
-    "/robot/telemetry": "robot_base",
-}
-# Topics written with the same stamp as a device-stamped message, which they follow.
-FOLLOWERS: dict[str, str] = {TOPIC_CALIBRATION: "l515", TOPIC_TF: "robot_base"}
+from rig.format import PROFILE, topics
+from rig.format.topics import DEVICE_STAMPED, FOLLOWERS
+from rig.record.recover import read_sync_records
 
 
 @dataclass
@@ -52,7 +42,7 @@ def _epoch_offsets(path: Path) -> dict[str, int]:
     offsets: dict[str, int] = {}
     with open(path, "rb") as stream:
         for _s, channel, message in make_reader(stream).iter_messages(log_time_order=False):
-            device = channel.topic[len(CLOCK_PREFIX):] if channel.topic.startswith(CLOCK_PREFIX) else None
+            device = topics.clock_device(channel.topic)
             if device and device not in offsets:
                 sample = json.loads(message.data)
                 host_s = sample.get("host_receive_s")

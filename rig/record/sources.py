@@ -16,45 +16,23 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-
-from rig import messages, recording
+from rig import recording
 from rig.clock import ClockConfig, ClockSync, ProbeSample, StampSample
 from rig.clock.samples import sample_to_dict
 from rig.errors import RigError
+from rig.format import FRAME_LIDAR, META_CLOCK_CONFIG, schemas, topics
+from rig.format.messages import RawImage, UwbBasebandFrame
 from rig.loop_thread import LoopThread
 from rig.record.recorder import Recorder, Stream
 
 log = logging.getLogger(__name__)
 
-TOPIC_COLOR = "/lidar/color"
-TOPIC_UWB_BASEBAND = "/uwb/baseband"
-TOPIC_UWB_RESPIRATION = "/uwb/respiration"
-TOPIC_ROBOT_COMMAND = "/robot/command"
-TOPIC_ROBOT_TELEMETRY = "/robot/telemetry"
-TOPIC_CLOCK_PREFIX = "/clock/"
-
 CALIBRATION_PERIOD_S = 1.0
-
-_CLOCK_SCHEMA = {"title": "lidar_rig.ClockSample", "type": "object",
-                 "properties": {"kind": {"type": "string", "enum": ["probe", "stamp"]},
-                                "host_send_s": {"type": "number"}, "device_receive_s": {"type": "number"},
-                                "device_send_s": {"type": "number"}, "host_receive_s": {"type": "number"},
-                                "device_s": {"type": "number"}}}
-_TELEMETRY_SCHEMA = {"title": "lidar_rig.RobotTelemetry", "type": "object",
-                     "properties": {"device_time_us": {"type": "integer"}, "position_m": {"type": "number"},
-                                    "position_from_start_m": {"type": "number"}, "velocity_m_s": {"type": "number"},
-                                    "battery_pct": {"type": "integer"}, "faults": {"type": "integer"},
-                                    "state": {"type": "string"}, "host_receive_ns": {"type": "integer"}}}
-_COMMAND_SCHEMA = {"title": "lidar_rig.RobotCommand", "type": "object",
-                   "properties": {"command": {"type": "string"}, "args": {"type": "object"},
-                                  "ok": {"type": "boolean"}, "error": {"type": "string"}}}
 
 
 @dataclass
@@ -72,7 +50,7 @@ class ClockedStream:
         self.recorder = recorder
         self.stream = stream
         self.sync = ClockSync(config)
-        self.topic = TOPIC_CLOCK_PREFIX + config.device
+        self.topic = topics.clock(config.device)
         self.stats = SourceStats()
         self._lock = threading.Lock()
         self._config_json = {"config": config.to_dict()}
@@ -84,11 +62,11 @@ class ClockedStream:
         payload = sample_to_dict(sample)
         stamp = self.recorder.host_ns_from_s(sample.host_receive_s)
         device_s = sample.device_s if isinstance(sample, StampSample) else sample.device_send_s
-        topic, schema, meta = self.topic, _CLOCK_SCHEMA, self._config_json
+        topic, schema, meta = self.topic, schemas.CLOCK_SAMPLE, self._config_json
 
         def write(w: recording.RecordingWriter) -> None:
             w.write_json(topic, payload, stamp, int(round(device_s * 1e9)), schema=schema,
-                         metadata={"config": _json(meta["config"])})
+                         metadata={META_CLOCK_CONFIG: _json(meta["config"])})
 
         self.stream.put(topic, stamp, write)
 
@@ -200,17 +178,17 @@ class L515Source(_ThreadedSource):
                                     distortion_model="plumb_bob" if intr.model == "none" else intr.model,
                                     distortion=list(intr.coeffs))
 
-            self.stream.put(recording.TOPIC_CALIBRATION, stamp, write_calibration)
+            self.stream.put(topics.CALIBRATION, stamp, write_calibration)
         depth, unit, serial = frame.depth, frame.depth_unit_m, self.driver.config.serial or ""
-        self.stream.put(recording.TOPIC_DEPTH, stamp,
+        self.stream.put(topics.DEPTH, stamp,
                         lambda w: w.write_depth(depth, unit, stamp, device_ns, sensor=f"l515 #{serial}"))
         if frame.color is not None:
             color = frame.color
             h, w_ = color.shape[:2]
-            msg = RawImage(frame_id=recording.FRAME_LIDAR, width=w_, height=h, encoding="rgb8", step=3 * w_,
+            msg = RawImage(frame_id=FRAME_LIDAR, width=w_, height=h, encoding="rgb8", step=3 * w_,
                            data=np.ascontiguousarray(color, np.uint8).tobytes())
             _timestamp(msg, stamp)
-            self.stream.put(TOPIC_COLOR, stamp, lambda w: w.write_proto(TOPIC_COLOR, msg, stamp, device_ns))
+            self.stream.put(topics.COLOR, stamp, lambda w: w.write_proto(topics.COLOR, msg, stamp, device_ns))
 
     def stats(self) -> dict[str, Any]:
         s = self.driver.stats
@@ -225,14 +203,10 @@ class UwbRecordConfig:
     """An LSL-style burst of time requests this often …"""
     probes_per_burst: int = 8
     probe_spacing_s: float = 0.064
-    respiration_window_s: float = 30.0
-    respiration_step_s: float = 5.0
-    respiration_min_s: float = 20.0
-    """The UWB pipeline needs two periods of its lowest band edge (0.1 Hz)."""
 
 
 class X4M05Source(_ThreadedSource):
-    """Baseband frames from :class:`drivers.x4m05.X4M05`, time-request bursts, online respiration."""
+    """Baseband frames from :class:`drivers.x4m05.X4M05` and time-request bursts."""
 
     name = "x4m05"
 
@@ -247,9 +221,6 @@ class X4M05Source(_ThreadedSource):
         self.sampling_hz = x4.BASEBAND_HZ if sampling_hz is None else sampling_hz
         self.stream = recorder.stream("x4m05")
         self.clock = ClockedStream(recorder, self.stream, ClockConfig(device="x4m05", source="probes"))
-        self._window: deque[tuple[float, int, Any]] = deque()  # (device s, host stamp ns, frame)
-        self._window_lock = threading.Lock()
-        self.respirations = 0
         self.lost_reported = False
         self.loss_reason = ""
 
@@ -261,7 +232,6 @@ class X4M05Source(_ThreadedSource):
     def start(self) -> None:
         self._spawn(self._run_frames, "record-x4m05")
         self._spawn(self._run_probes, "record-x4m05-sync")
-        self._spawn(self._run_respiration, "record-x4m05-resp")
 
     def _burst(self) -> None:
         for _ in range(self.config.probes_per_burst):
@@ -306,50 +276,15 @@ class X4M05Source(_ThreadedSource):
         stamp = self.clock.to_host_ns(frame.device_time_s, frame.host_rx_ns / 1e9)
         device_us = int(round(frame.device_time_s * 1e6))
         self.clock.stats.messages += 1
-        msg = messages.UwbBasebandFrame(
+        msg = UwbBasebandFrame(
             frame_counter=frame.frame_counter, range_offset_m=float(frame.range_m[0]),
             bin_length_m=frame.bin_length_m, carrier_hz=frame.carrier_hz, sampling_hz=self.sampling_hz,
             i=frame.baseband.real.astype(np.float32).tolist(), q=frame.baseband.imag.astype(np.float32).tolist(),
             device_time_us=device_us,
         )
         _timestamp(msg, stamp)
-        self.stream.put(TOPIC_UWB_BASEBAND, stamp,
-                        lambda w: w.write_proto(TOPIC_UWB_BASEBAND, msg, stamp, device_us * 1000))
-        with self._window_lock:
-            self._window.append((frame.device_time_s, stamp, frame))
-            while self._window and frame.device_time_s - self._window[0][0] > self.config.respiration_window_s:
-                self._window.popleft()
-
-    def _run_respiration(self) -> None:
-        """Every step, the reference rate over the last window (its own thread: the FFTs never delay frames)."""
-        while not self._stop.wait(self.config.respiration_step_s):
-            with self._window_lock:
-                window = list(self._window)
-            if len(window) < 2 or window[-1][0] - window[0][0] < self.config.respiration_min_s:
-                continue
-            self._respiration(window)
-
-    def _respiration(self, window: list[tuple[float, int, Any]]) -> None:
-        from pipeline.uwb import respiration_from_frames
-
-        frames = [f for _, _, f in window]
-        try:
-            results = respiration_from_frames(frames)
-        except RigError as exc:
-            log.debug("uwb respiration: %s", exc)
-            return
-        stamp = window[-1][1]
-        for person, r in enumerate(results):
-            msg = messages.UwbRespiration(
-                rate_bpm=r.rate_bpm, breath_count_bpm=r.breath_count_bpm,
-                window_s=float(window[-1][0] - window[0][0]), frame_rate_hz=r.frame_rate_hz,
-                selected_bin=r.selected_bin, selected_range_m=r.selected_range_m,
-                displacement_mm=(np.asarray(r.displacement_m) * 1e3).astype(np.float32).tolist(), person=person)
-            _timestamp(msg, stamp)
-            device_ns = int(round(window[-1][0] * 1e9))
-            self.stream.put(TOPIC_UWB_RESPIRATION, stamp,
-                            lambda w, m=msg: w.write_proto(TOPIC_UWB_RESPIRATION, m, stamp, device_ns))
-            self.respirations += 1
+        self.stream.put(topics.UWB_BASEBAND, stamp,
+                        lambda w: w.write_proto(topics.UWB_BASEBAND, msg, stamp, device_us * 1000))
 
     def stats(self) -> dict[str, Any]:
         s = self.driver.stats
@@ -414,8 +349,8 @@ class RobotBaseSource:
         except RigError as exc:
             ok, error = False, str(exc)
         payload = {"command": name, "args": kwargs, "ok": ok, "error": error}
-        self.stream.put(TOPIC_ROBOT_COMMAND, stamp,
-                        lambda w: w.write_json(TOPIC_ROBOT_COMMAND, payload, stamp, schema=_COMMAND_SCHEMA))
+        self.stream.put(topics.ROBOT_COMMAND, stamp,
+                        lambda w: w.write_json(topics.ROBOT_COMMAND, payload, stamp, schema=schemas.ROBOT_COMMAND))
         if not ok:
             self.recorder.event(f"robot base {name} failed: {error}", level="error", name="robot_base")
         return ok
@@ -439,10 +374,10 @@ class RobotBaseSource:
         self.telemetry += 1
 
         def write(w: recording.RecordingWriter) -> None:
-            w.write_json(TOPIC_ROBOT_TELEMETRY, payload, stamp, device_ns, schema=_TELEMETRY_SCHEMA)
+            w.write_json(topics.ROBOT_TELEMETRY, payload, stamp, device_ns, schema=schemas.ROBOT_TELEMETRY)
             w.write_pose(pose, stamp)
 
-        self.stream.put(TOPIC_ROBOT_TELEMETRY, stamp, write)
+        self.stream.put(topics.ROBOT_TELEMETRY, stamp, write)
 
     async def _clock_loop(self, base: Any) -> None:
         """The driver keeps heartbeat echoes as (offset, round trip, host receive); turn new ones into probes.

@@ -1,0 +1,52 @@
+"""JSON schemas of the rig's JSON channels, in one place (encoding ``jsonschema``; Foxglove plots them).
+
+The ``title`` is the MCAP schema name. Channels written without a schema here
+(simulator truth, pipeline outputs) get a plain ``object`` schema named after the topic.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+CLOCK_SAMPLE: dict[str, Any] = {
+    "title": "lidar_rig.ClockSample", "type": "object",
+    "properties": {"kind": {"type": "string", "enum": ["probe", "stamp"]},
+                   "host_send_s": {"type": "number"}, "device_receive_s": {"type": "number"},
+                   "device_send_s": {"type": "number"}, "host_receive_s": {"type": "number"},
+                   "device_s": {"type": "number"}},
+}
+ROBOT_TELEMETRY: dict[str, Any] = {
+    "title": "lidar_rig.RobotTelemetry", "type": "object",
+    "properties": {"device_time_us": {"type": "integer"}, "position_m": {"type": "number"},
+                   "position_from_start_m": {"type": "number"}, "velocity_m_s": {"type": "number"},
+                   "battery_pct": {"type": "integer"}, "faults": {"type": "integer"},
+                   "state": {"type": "string"}, "host_receive_ns": {"type": "integer"}},
+}
+ROBOT_COMMAND: dict[str, Any] = {
+    "title": "lidar_rig.RobotCommand", "type": "object",
+    "properties": {"command": {"type": "string"}, "args": {"type": "object"},
+                   "ok": {"type": "boolean"}, "error": {"type": "string"}},
+}
+RECORDER_STATS: dict[str, Any] = {
+    "title": "lidar_rig.RecorderStats", "type": "object",
+    "properties": {
+        "elapsed_s": {"type": "number"},
+        "messages": {"type": "object", "additionalProperties": {"type": "integer"}},
+        "dropped": {"type": "object", "additionalProperties": {"type": "integer"}},
+        "late": {"type": "object", "additionalProperties": {"type": "integer"}},
+        "queue_depth": {"type": "object", "additionalProperties": {"type": "integer"}},
+        "bytes_written": {"type": "integer"},
+        "devices": {"type": "object"},
+    },
+}
+STRAYSCANNER_IMU: dict[str, Any] = {
+    "title": "strayscanner.Imu",
+    "description": "Stray Scanner imu.csv sample in the iPhone's CoreMotion device frame "
+                   "(x right, y toward the top edge, z out of the screen); acceleration includes gravity.",
+    "type": "object",
+    "properties": {
+        "t_s": {"type": "number", "description": "device uptime, s"},
+        **{k: {"type": "number", "description": "m/s²"} for k in ("a_x", "a_y", "a_z")},
+        **{k: {"type": "number", "description": "rad/s"} for k in ("alpha_x", "alpha_y", "alpha_z")},
+    },
+}

@@ -1,0 +1,62 @@
+"""Every topic of a rig recording, and which device's clock stamps it (docs/recording-format.md).
+
+Writers and readers use these names; none spells a topic itself.
+"""
+
+from __future__ import annotations
+
+# The LiDAR (L515, simulator, importers).
+DEPTH = "/lidar/depth"
+CALIBRATION = "/lidar/calibration"
+COLOR = "/lidar/color"
+CONFIDENCE = "/lidar/confidence"
+"""Stray Scanner per-pixel confidence."""
+IMU = "/imu"
+"""Stray Scanner IMU."""
+TF = "/tf"
+
+# Simulator ground truth.
+TRUTH = "/sim/truth"
+INSTANCES = "/sim/instances"
+
+# The UWB radar (X4M05) and the robot base.
+UWB_BASEBAND = "/uwb/baseband"
+UWB_RESPIRATION_LEGACY = "/uwb/respiration"
+"""An online radar rate the recorder wrote until nothing read it; old files still carry it (resync re-times it)."""
+ROBOT_TELEMETRY = "/robot/telemetry"
+ROBOT_COMMAND = "/robot/command"
+
+# The recorder's own channels.
+STATS = "/rig/stats"
+EVENTS = "/rig/events"
+
+_CLOCK_PREFIX = "/clock/"
+_PIPELINE_PREFIX = "/pipeline/target"
+
+
+def clock(device: str) -> str:
+    """``/clock/<device>``: the raw clock-sync samples of one device."""
+    return _CLOCK_PREFIX + device
+
+
+def clock_device(topic: str) -> str | None:
+    """The device of a ``/clock/<device>`` topic, None for any other topic."""
+    return topic[len(_CLOCK_PREFIX):] if topic.startswith(_CLOCK_PREFIX) else None
+
+
+def pipeline_output(target: int, stream: str) -> str:
+    """``/pipeline/target<N>/<stream>`` (``translation``, ``respiration``, ``rate``) of ``rig analyze --outputs``."""
+    return f"{_PIPELINE_PREFIX}{target}/{stream}"
+
+
+DEVICE_STAMPED: dict[str, str] = {
+    DEPTH: "l515",
+    COLOR: "l515",
+    UWB_BASEBAND: "x4m05",
+    UWB_RESPIRATION_LEGACY: "x4m05",
+    ROBOT_TELEMETRY: "robot_base",
+}
+"""Topics whose ``publish_time`` is the device's own clock, by device (what ``resync`` re-times)."""
+
+FOLLOWERS: dict[str, str] = {CALIBRATION: "l515", TF: "robot_base"}
+"""Topics written with the same stamp as a device-stamped message, which they follow."""
