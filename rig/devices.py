@@ -373,7 +373,7 @@ async def probe_robot_base(backend: BleakBackendClasses | None, address: str, na
         probe.result = str(exc) or f"no telemetry and heartbeat reply within {4 * timeout_s:g} s"
         await _close_quietly(base)
         return probe
-    rtt_ms = min(s.round_trip_us for s in base.clock_samples) / 1e3
+    rtt_ms = (base.round_trip_us or 0.0) / 1e3
     telemetry = base.latest.telemetry if base.latest is not None else None
     await _close_quietly(base)
     probe.latency_ms = round(rtt_ms, 2)

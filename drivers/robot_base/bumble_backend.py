@@ -135,11 +135,20 @@ class VirtualAir:
         finally:
             await self.remove_scan_listener(listener)
 
-    def bleak_backend(self) -> BleakBackendClasses:
-        """bleak client and scanner classes bound to this air (pass as ``backend=``)."""
+    def bleak_backend(self, pairing_key: bytes | None | str = "sim") -> BleakBackendClasses:
+        """bleak client and scanner classes bound to this air (pass as ``backend=``).
+
+        ``pairing_key``: the key the driver pairs with when its config names
+        none; by default the simulator's ``SIM_PAIRING_KEY``; None: the driver
+        attempts no pairing (an unpaired central).
+        """
+        if pairing_key == "sim":
+            from drivers.robot_base.simulator import SIM_PAIRING_KEY  # here: the simulator imports this module
+
+            pairing_key = SIM_PAIRING_KEY
         scanner = type("BumbleBleakScanner", (BumbleBleakScanner,), {"air": self})
         client = type("BumbleBleakClient", (BumbleBleakClient,), {"air": self})
-        return BleakBackendClasses(client=client, scanner=scanner)
+        return BleakBackendClasses(client=client, scanner=scanner, pairing_key=pairing_key if isinstance(pairing_key, bytes) else None)
 
 
 def advertisement_data(advertisement: Advertisement) -> AdvertisementData:

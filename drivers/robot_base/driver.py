@@ -8,6 +8,12 @@ cannot send STOP over a lost link); a lost link is re-established with
 back-off and notifications are re-subscribed; leaving the ``async with``
 block, normally or by exception, sends STOP.
 
+Only the rig the base is paired with may drive it: with
+``RobotBaseConfig.pairing_key`` the driver answers the base's challenge right
+after every connect (PROTOCOL.md, Pairing). A base that rebooted (its clock
+went back) or a link that could not be re-established sets
+:attr:`RobotBase.loss_reason`, which a recorder treats as the end of a trial.
+
 ``backend=None`` uses the platform's bleak backend (the lab);
 ``VirtualAir.bleak_backend()`` from :mod:`drivers.robot_base.bumble_backend`
 runs the same code against the simulator.
@@ -20,7 +26,7 @@ import collections
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 
 from bleak import BleakClient, BleakScanner
@@ -34,6 +40,9 @@ from drivers.robot_base.protocol import (
     NUS_SERVICE_UUID,
     NUS_TX_UUID,
     Ack,
+    AuthBegin,
+    AuthChallenge,
+    AuthResponse,
     BaseState,
     ClearFaults,
     Fault,
@@ -43,12 +52,15 @@ from drivers.robot_base.protocol import (
     Message,
     MoveBy,
     Nack,
+    NackReason,
     SetVelocity,
     Stop,
     Telemetry,
+    auth_mac,
     decode,
     encode,
 )
+from rig.clock.samples import ProbeSample, probe_offset_s, probe_round_trip_s
 from rig.errors import RigError
 
 log = logging.getLogger(__name__)
@@ -60,6 +72,18 @@ class BleakBackendClasses:
 
     client: type[BaseBleakClient]
     scanner: type[BaseBleakScanner]
+    pairing_key: bytes | None = None
+    """Key of the bases this backend reaches, used when ``RobotBaseConfig.pairing_key`` is None
+    (the simulated air offers its simulators' key, so callers that build both need not pass it)."""
+
+
+class PairingRefused(RigError):
+    """The base refused this rig's pairing answer: retrying with the same key cannot help."""
+
+
+REBOOT_CLOCK_TOLERANCE_S = 1.0
+"""A telemetry device time this far behind the last one (or behind the clock estimate) means the base rebooted.
+The base's u48 µs clock never wraps in practice (8.9 years), and its offset estimate errs by milliseconds."""
 
 
 @dataclass(frozen=True)
@@ -86,8 +110,12 @@ class RobotBaseConfig:
     backoff_initial_s: float = 0.1
     backoff_max_s: float = 2.0
     telemetry_queue_size: int = 256
+    pairing_key: bytes | None = field(default=None, repr=False)
+    """This rig's 32-byte key (PROTOCOL.md, Pairing); None: the backend's key, or no pairing attempted."""
 
     def __post_init__(self) -> None:
+        if self.pairing_key is not None and len(self.pairing_key) != 32:
+            raise RigError(f"RobotBaseConfig.pairing_key is {len(self.pairing_key)} bytes, expected 32")
         lo, hi = self.travel_limits_m
         if not lo <= 0.0 <= hi:
             raise RigError(f"RobotBaseConfig.travel_limits_m={self.travel_limits_m} must contain 0 (the start position)")
@@ -107,15 +135,6 @@ class TelemetrySample:
     position_from_start_m: float
 
 
-@dataclass(frozen=True)
-class ClockSample:
-    """One NTP-style exchange: base clock minus host clock, and the round trip it came from."""
-
-    offset_us: float
-    round_trip_us: float
-    host_time_us: int
-
-
 class RobotBase:
     """Async driver for the base: ``async with RobotBase(config) as base: await base.move_by(0.2, 0.1)``."""
 
@@ -125,14 +144,17 @@ class RobotBase:
         self.disconnected = asyncio.Event()  # set by bleak's disconnect callback
         self.telemetry: asyncio.Queue[TelemetrySample] = asyncio.Queue(config.telemetry_queue_size)
         self.latest: TelemetrySample | None = None
-        self.clock_samples: collections.deque[ClockSample] = collections.deque(maxlen=64)
+        self.clock_samples: collections.deque[ProbeSample] = collections.deque(maxlen=64)
+        """Raw heartbeat exchanges in seconds (host: ``time.monotonic``; base: its clock); newest last."""
         self.heartbeat_task: asyncio.Task[None] | None = None
         self.reconnect_count = 0
         self.fault_reason: str | None = None  # host-side latched fault; cleared by clear_faults()
+        self.loss_reason: str | None = None
+        """Set, and never cleared, when the trial's base is gone: it rebooted, or the link could not be re-made."""
         self.bad_frames = 0
         self._client: BleakClient | None = None
         self._supervisor: asyncio.Task[None] | None = None
-        self._pending: dict[int, tuple[type, asyncio.Future[Message]]] = {}
+        self._pending: dict[int, tuple[type, asyncio.Future[Message]]] = {}  # seq -> (command class, reply)
         self._heartbeats_sent: dict[int, int] = {}  # seq -> host send time (µs)
         self._last_reply_us: int | None = None
         self._seq = 0
@@ -162,7 +184,8 @@ class RobotBase:
                 await self._first_telemetry.wait()
         except TimeoutError:
             await self.close()
-            raise RigError(f"robot base {self._target()}: connected but no telemetry within {self.config.command_timeout_s * 4} s") from None
+            hint = "" if self._pairing_key() else " (a paired base sends telemetry only after pairing: is a pairing key needed?)"
+            raise RigError(f"robot base {self._target()}: connected but no telemetry within {self.config.command_timeout_s * 4} s{hint}") from None
 
     async def close(self) -> None:
         """Stop the base, stop heartbeating and disconnect; safe to call twice."""
@@ -219,11 +242,31 @@ class RobotBase:
             async with asyncio.timeout(self.config.connect_timeout_s * 2):
                 await client.connect()
                 await client.start_notify(NUS_TX_UUID, self._on_notification)
+            await self._authenticate(client)
         except BaseException:
             if client.is_connected:
                 await client.disconnect()
             raise
         return client
+
+    def _pairing_key(self) -> bytes | None:
+        if self.config.pairing_key is not None:
+            return self.config.pairing_key
+        return self.backend.pairing_key if self.backend is not None else None
+
+    async def _authenticate(self, client: BleakClient) -> None:
+        """Answer this connection's challenge (PROTOCOL.md, Pairing); no key: nothing is attempted."""
+        key = self._pairing_key()
+        if key is None:
+            return
+        _, challenge = await self._request(client, AuthBegin())
+        if not isinstance(challenge, AuthChallenge):
+            raise PairingRefused(f"robot base {self._target()}: pairing refused ({_why(challenge)})")
+        _, answer = await self._request(client, AuthResponse(auth_mac(key, challenge.nonce)))
+        if isinstance(answer, Nack):
+            if answer.reason is NackReason.BUSY:
+                raise RigError(f"robot base {self._target()}: pairing refused: another central controls the base")
+            raise PairingRefused(f"robot base {self._target()}: pairing refused (wrong key?)")
 
     async def _connect_with_backoff(self) -> None:
         delay = self.config.backoff_initial_s
@@ -231,6 +274,9 @@ class RobotBase:
         for attempt in range(1, self.config.connect_attempts + 1):
             try:
                 client = await self._connect_once()
+            except PairingRefused as exc:
+                self._link_error = str(exc).removeprefix(f"robot base {self._target()}: ")
+                raise
             except (BleakError, RigError, TimeoutError, OSError) as exc:
                 last_error = exc
                 log.info("robot base: connect attempt %d failed (%s); retrying in %.2f s", attempt, exc, delay)
@@ -262,7 +308,12 @@ class RobotBase:
             self._fail_pending("link lost")
             try:
                 await self._connect_with_backoff()
+            except PairingRefused as exc:
+                self._declare_lost(f"link lost: reconnected but {self._link_error}")
+                log.error("%s", exc)
+                return
             except RigError as exc:
+                self._declare_lost(f"link lost: not reconnected after {self.config.connect_attempts} attempts ({exc})")
                 log.error("%s", exc)
                 return
             self.reconnect_count += 1
@@ -308,16 +359,22 @@ class RobotBase:
             log.debug("robot base: heartbeat reply seq %d matches no heartbeat sent", seq)
             return
         self._last_reply_us = host_receive_us
-        offset = ((reply.base_rx_us - sent_us) + (reply.base_tx_us - host_receive_us)) / 2
-        round_trip = (host_receive_us - sent_us) - (reply.base_tx_us - reply.base_rx_us)
-        self.clock_samples.append(ClockSample(offset, round_trip, host_receive_us))
+        self.clock_samples.append(ProbeSample(sent_us / 1e6, reply.base_rx_us / 1e6, reply.base_tx_us / 1e6, host_receive_us / 1e6))
+
+    def _best_probe(self) -> ProbeSample | None:
+        return min(self.clock_samples, key=probe_round_trip_s) if self.clock_samples else None
 
     @property
     def clock_offset_us(self) -> float | None:
         """Base clock minus host clock, from the recent exchange with the shortest round trip."""
-        if not self.clock_samples:
-            return None
-        return min(self.clock_samples, key=lambda s: s.round_trip_us).offset_us
+        best = self._best_probe()
+        return None if best is None else probe_offset_s(best) * 1e6
+
+    @property
+    def round_trip_us(self) -> float | None:
+        """The shortest recent heartbeat round trip (the bound on the offset's error, ×2)."""
+        best = self._best_probe()
+        return None if best is None else probe_round_trip_s(best) * 1e6
 
     def device_time_to_host_ns(self, device_time_us: int) -> int:
         """Map a base timestamp onto ``time.monotonic_ns()`` using the clock estimate."""
@@ -337,9 +394,10 @@ class RobotBase:
             log.warning("robot base: dropped notification: %s", exc)
             return
         match frame.message:
-            case Ack() | Nack() as reply:
+            case Ack() | Nack() | AuthChallenge() as reply:
                 pending = self._pending.get(frame.seq)
-                if pending is not None and pending[0].TYPE == reply.acked_type and not pending[1].done():
+                answers = AuthBegin.TYPE if isinstance(reply, AuthChallenge) else reply.acked_type
+                if pending is not None and pending[0].TYPE == answers and not pending[1].done():
                     pending[1].set_result(reply)
             case HeartbeatReply() as reply:
                 self._on_heartbeat_reply(frame.seq, reply, host_receive_ns // 1000)
@@ -347,6 +405,8 @@ class RobotBase:
                 self._on_telemetry(telemetry, host_receive_ns)
 
     def _on_telemetry(self, telemetry: Telemetry, host_receive_ns: int) -> None:
+        if self.latest is not None and self._rebooted(telemetry, host_receive_ns):
+            return
         if self._origin_m is None:
             self._origin_m = telemetry.position_m
         sample = TelemetrySample(telemetry, host_receive_ns, telemetry.position_m - self._origin_m)
@@ -358,6 +418,32 @@ class RobotBase:
         self.telemetry.put_nowait(sample)
         self._first_telemetry.set()
         self._guard_travel(sample)
+
+    def _rebooted(self, telemetry: Telemetry, host_receive_ns: int) -> bool:
+        """Detect a base that restarted since the last telemetry: its clock (and odometry) began again at 0.
+
+        Compared with the last telemetry and with the clock estimate, so that a
+        reboot is seen even after a long reconnect. Latches a fault (the start
+        position is meaningless now) and sets :attr:`loss_reason`.
+        """
+        assert self.latest is not None
+        now_us = telemetry.device_time_us
+        back_s = (self.latest.telemetry.device_time_us - now_us) / 1e6
+        offset = self.clock_offset_us
+        behind_s = 0.0 if offset is None else (host_receive_ns / 1000 + offset - now_us) / 1e6
+        if max(back_s, behind_s) <= REBOOT_CLOCK_TOLERANCE_S:
+            return False
+        if self.loss_reason is None:
+            went_back = back_s if back_s > REBOOT_CLOCK_TOLERANCE_S else behind_s
+            self._declare_lost(f"base rebooted: device clock went back {went_back:.1f} s (odometry restarted)")
+            self._latch_fault(self.loss_reason or "base rebooted")
+            self.clock_samples.clear()  # exchanges with the old clock would corrupt the offset
+        return True
+
+    def _declare_lost(self, reason: str) -> None:
+        if self.loss_reason is None:
+            self.loss_reason = reason
+            log.error("robot base %s: %s", self._target(), reason)
 
     def _guard_travel(self, sample: TelemetrySample) -> None:
         """Stop before the travel limit: the base only knows its own, wider limits."""
@@ -384,6 +470,8 @@ class RobotBase:
         return self._seq
 
     def _require_ready(self) -> BleakClient:
+        if self.loss_reason is not None:
+            raise RigError(f"robot base {self._target()}: {self.loss_reason}")
         if self._link_error is not None:
             raise RigError(f"robot base {self._target()}: {self._link_error}")
         if self._client is None or not self._client.is_connected:
@@ -397,6 +485,12 @@ class RobotBase:
         client = self._client
         if client is None or not client.is_connected:
             raise RigError(f"robot base {self._target()}: not connected")
+        seq, reply = await self._request(client, msg)
+        if isinstance(reply, Nack):
+            raise RigError(f"robot base refused {type(msg).__name__} (seq {seq}): {reply.reason.name}")
+
+    async def _request(self, client: BleakClient, msg: Message) -> tuple[int, Message]:
+        """Send ``msg`` and return the base's answer to it (ACK, NACK or challenge); silence is a RigError."""
         seq = self._next_seq()
         future: asyncio.Future[Message] = asyncio.get_running_loop().create_future()
         self._pending[seq] = (type(msg), future)
@@ -411,8 +505,7 @@ class RobotBase:
             raise RigError(f"robot base: sending {name} (seq {seq}) failed: {exc}") from exc
         finally:
             self._pending.pop(seq, None)
-        if isinstance(reply, Nack):
-            raise RigError(f"robot base refused {name} (seq {seq}): {reply.reason.name}")
+        return seq, reply
 
     async def _motion(self, msg: Message) -> None:
         """A motion command: on any failure the base is told to stop."""
@@ -503,3 +596,7 @@ class RobotBase:
     def base_faults(self) -> Fault:
         """Fault flags of the newest telemetry."""
         return self.latest.telemetry.faults if self.latest else Fault.NONE
+
+
+def _why(reply: Message) -> str:
+    return reply.reason.name if isinstance(reply, Nack) else f"unexpected {type(reply).__name__}"

@@ -11,7 +11,10 @@ never negotiate a larger one, and the protocol must not depend on it.
 
 from __future__ import annotations
 
+import binascii
 import enum
+import hashlib
+import hmac
 import struct
 from dataclasses import dataclass
 from typing import ClassVar
@@ -30,6 +33,10 @@ VELOCITY_UNIT_M_S = 1e-4  # 0.1 mm/s
 POSITION_UNIT_M = 1e-6  # 1 µm
 ACCEL_UNIT_M_S2 = 1e-3  # 1 mm/s²
 U48_MAX = (1 << 48) - 1
+PAIRING_KEY_BYTES = 32
+AUTH_NONCE_BYTES = 16
+AUTH_MAC_BYTES = 16
+AUTH_DOMAIN = b"lidar-rig-base auth v1"  # domain separation: this MAC authenticates nothing else
 
 
 class MsgType(enum.IntEnum):
@@ -40,10 +47,18 @@ class MsgType(enum.IntEnum):
     STOP = 0x03
     HEARTBEAT = 0x04
     CLEAR_FAULTS = 0x05
+    AUTH_BEGIN = 0x06
+    AUTH_RESPONSE = 0x07
+    SET_TRAVEL_LIMIT = 0x08
     ACK = 0x81
     NACK = 0x82
     HEARTBEAT_REPLY = 0x83
     TELEMETRY = 0x84
+    AUTH_CHALLENGE = 0x85
+
+
+HOST_TO_BASE = frozenset(t for t in MsgType if t < 0x80)
+"""Types the base accepts; a base->host type sent to the base is ``UNKNOWN_TYPE`` (PROTOCOL.md, NACK order)."""
 
 
 class NackReason(enum.IntEnum):
@@ -55,6 +70,9 @@ class NackReason(enum.IntEnum):
     LIMIT = 4  # beyond the firmware's speed/accel/travel limits
     FAULTED = 5  # a latched fault must be cleared first
     NO_HEARTBEAT = 6  # motion refused: no heartbeat within the watchdog timeout
+    NOT_AUTHENTICATED = 7  # this connection has not completed the pairing challenge
+    AUTH_FAILED = 8  # wrong MAC, or no challenge outstanding on this connection
+    BUSY = 9  # another authenticated central holds control of the base
 
 
 class Fault(enum.IntFlag):
@@ -135,6 +153,33 @@ class ClearFaults:
 
 
 @dataclass(frozen=True)
+class AuthBegin:
+    """Ask the base for this connection's pairing challenge (a fresh nonce)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.AUTH_BEGIN
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<")
+
+
+@dataclass(frozen=True)
+class AuthResponse:
+    """Proof of the pairing key: :func:`auth_mac` over the base's nonce."""
+
+    mac: bytes
+    TYPE: ClassVar[MsgType] = MsgType.AUTH_RESPONSE
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct(f"<{AUTH_MAC_BYTES}s")
+
+
+@dataclass(frozen=True)
+class SetTravelLimit:
+    """Narrow the firmware travel window to ``[low_m, high_m]`` of odometry (within ±1 m, containing the position)."""
+
+    low_m: float
+    high_m: float
+    TYPE: ClassVar[MsgType] = MsgType.SET_TRAVEL_LIMIT
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<ii")
+
+
+@dataclass(frozen=True)
 class Ack:
     """The command with the frame's ``seq`` was accepted."""
 
@@ -178,10 +223,21 @@ class Telemetry:
     LAYOUT: ClassVar[struct.Struct] = struct.Struct("<6sihBBB")
 
 
-Message = SetVelocity | MoveBy | Stop | Heartbeat | ClearFaults | Ack | Nack | HeartbeatReply | Telemetry
+@dataclass(frozen=True)
+class AuthChallenge:
+    """The base's nonce for this connection (seq = the AUTH_BEGIN's); answered by AUTH_RESPONSE."""
+
+    nonce: bytes
+    TYPE: ClassVar[MsgType] = MsgType.AUTH_CHALLENGE
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct(f"<{AUTH_NONCE_BYTES}s")
+
+
+Message = (SetVelocity | MoveBy | Stop | Heartbeat | ClearFaults | AuthBegin | AuthResponse | SetTravelLimit | Ack | Nack
+           | HeartbeatReply | Telemetry | AuthChallenge)
 MESSAGE_CLASSES: dict[MsgType, type] = {
     cls.TYPE: cls
-    for cls in (SetVelocity, MoveBy, Stop, Heartbeat, ClearFaults, Ack, Nack, HeartbeatReply, Telemetry)
+    for cls in (SetVelocity, MoveBy, Stop, Heartbeat, ClearFaults, AuthBegin, AuthResponse, SetTravelLimit, Ack, Nack,
+                HeartbeatReply, Telemetry, AuthChallenge)
 }
 
 
@@ -197,13 +253,18 @@ class Frame:
 
 
 def crc16_ccitt(data: bytes, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF): what ESP-IDF's ``esp_crc16_be`` family provides."""
-    for byte in data:
-        crc ^= byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-            crc &= 0xFFFF
-    return crc
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection): ``binascii.crc_hqx`` is exactly this, in C."""
+    return binascii.crc_hqx(data, crc)
+
+
+# --- pairing --------------------------------------------------------------------------
+
+
+def auth_mac(key: bytes, nonce: bytes) -> bytes:
+    """HMAC-SHA256(key, AUTH_DOMAIN || nonce) truncated to 16 bytes (128 bits: enough against online guessing)."""
+    if len(key) != PAIRING_KEY_BYTES:
+        raise RigError(f"robot-base pairing key is {len(key)} bytes, expected {PAIRING_KEY_BYTES}")
+    return hmac.new(key, AUTH_DOMAIN + nonce, hashlib.sha256).digest()[:AUTH_MAC_BYTES]
 
 
 # --- field quantisation ---------------------------------------------------------------
@@ -238,8 +299,21 @@ def _payload_fields(msg: Message) -> tuple:
                 _quantise(msg.speed_m_s, VELOCITY_UNIT_M_S, 0, 65535, f"{name}.speed_m_s"),
                 _quantise(msg.accel_m_s2, ACCEL_UNIT_M_S2, 0, 65535, f"{name}.accel_m_s2"),
             )
-        case Stop() | ClearFaults():
+        case Stop() | ClearFaults() | AuthBegin():
             return ()
+        case AuthResponse():
+            if len(msg.mac) != AUTH_MAC_BYTES:
+                raise RigError(f"robot-base message field {name}.mac is {len(msg.mac)} bytes, expected {AUTH_MAC_BYTES}")
+            return (bytes(msg.mac),)
+        case AuthChallenge():
+            if len(msg.nonce) != AUTH_NONCE_BYTES:
+                raise RigError(f"robot-base message field {name}.nonce is {len(msg.nonce)} bytes, expected {AUTH_NONCE_BYTES}")
+            return (bytes(msg.nonce),)
+        case SetTravelLimit():
+            return (
+                _quantise(msg.low_m, POSITION_UNIT_M, -(2**31), 2**31 - 1, f"{name}.low_m"),
+                _quantise(msg.high_m, POSITION_UNIT_M, -(2**31), 2**31 - 1, f"{name}.high_m"),
+            )
         case Heartbeat():
             if not 0 <= msg.host_time_us < 2**64:
                 raise RigError(f"robot-base message field {name}.host_time_us={msg.host_time_us!r} does not fit 64 bits")
@@ -279,6 +353,14 @@ def _message_from_fields(msg_type: MsgType, fields: tuple) -> Message:
             return ClearFaults()
         case MsgType.HEARTBEAT:
             return Heartbeat(fields[0])
+        case MsgType.AUTH_BEGIN:
+            return AuthBegin()
+        case MsgType.AUTH_RESPONSE:
+            return AuthResponse(fields[0])
+        case MsgType.AUTH_CHALLENGE:
+            return AuthChallenge(fields[0])
+        case MsgType.SET_TRAVEL_LIMIT:
+            return SetTravelLimit(fields[0] * POSITION_UNIT_M, fields[1] * POSITION_UNIT_M)
         case MsgType.ACK:
             return Ack(fields[0])
         case MsgType.NACK:
@@ -321,13 +403,20 @@ def frame_length(msg_type: MsgType) -> int:
     return HEADER.size + MESSAGE_CLASSES[msg_type].LAYOUT.size + CRC.size
 
 
-def decode(data: bytes | bytearray) -> Frame:
-    """Parse one frame, naming the byte offset of whatever is wrong with it."""
+def decode(data: bytes | bytearray, accept: frozenset[MsgType] | None = None) -> Frame:
+    """Parse one frame, naming the byte offset of whatever is wrong with it.
+
+    The checks run in the order PROTOCOL.md fixes (length ≥ 4, type, length of
+    that type, CRC), so the base's NACK reason is defined for every bad frame.
+    ``accept`` limits the types (the base passes :data:`HOST_TO_BASE`).
+    """
     data = bytes(data)
     if len(data) < HEADER.size + CRC.size:
         raise FrameError(f"robot-base frame: {len(data)} bytes, shorter than the 4-byte minimum", NackReason.BAD_LENGTH)
     try:
         msg_type = MsgType(data[0])
+        if accept is not None and msg_type not in accept:
+            raise ValueError(msg_type)
     except ValueError:
         raise FrameError(f"robot-base frame: unknown message type 0x{data[0]:02X} at byte offset 0", NackReason.UNKNOWN_TYPE) from None
     expected = frame_length(msg_type)
@@ -345,3 +434,8 @@ def decode(data: bytes | bytearray) -> Frame:
         )
     fields = MESSAGE_CLASSES[msg_type].LAYOUT.unpack_from(data, HEADER.size)
     return Frame(seq=data[1], message=_message_from_fields(msg_type, fields))
+
+
+def nack_for(data: bytes | bytearray, reason: NackReason) -> tuple[int, Nack]:
+    """The ``(seq, NACK)`` a base answers a bad frame with: byte 1 and byte 0 of what it got, 0 where missing."""
+    return (data[1] if len(data) > 1 else 0), Nack(data[0] if data else 0, reason)

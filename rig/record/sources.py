@@ -378,7 +378,7 @@ class RobotBaseSource:
         self.loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self.loop.run_forever, name="record-robot-base", daemon=True)
         self._tasks: list[asyncio.Task[None]] = []
-        self._last_probe_us = -1
+        self._last_probe_s = -math.inf
         self.telemetry = 0
 
     def start(self, timeout_s: float = 15.0) -> Any:
@@ -443,23 +443,14 @@ class RobotBaseSource:
         self.stream.put(TOPIC_ROBOT_TELEMETRY, stamp, write)
 
     async def _clock_loop(self, base: Any) -> None:
-        """The driver keeps heartbeat echoes as (offset, round trip, host receive); turn new ones into probes.
-
-        The driver does not keep the four raw stamps, so each echo becomes the
-        equivalent single-stamp probe (t1 = t2, as PROBE docs allow for echoes):
-        t0 = t3 − rtt and t1 = offset + (t0 + t3) / 2 give exactly the driver's
-        offset and round trip, which is all a probe fit uses.
-        """
+        """The driver keeps each heartbeat exchange as a raw :class:`ProbeSample`; add the new ones as they are."""
         while True:
             await asyncio.sleep(base.config.heartbeat_period_s / 2)
-            for s in list(base.clock_samples):
-                if s.host_time_us <= self._last_probe_us:
+            for sample in list(base.clock_samples):
+                if sample.host_receive_s <= self._last_probe_s:
                     continue
-                self._last_probe_us = s.host_time_us
-                t3 = s.host_time_us / 1e6
-                t0 = t3 - s.round_trip_us / 1e6
-                t1 = s.offset_us / 1e6 + (t0 + t3) / 2.0
-                self.clock.add(ProbeSample(t0, t1, t1, t3))
+                self._last_probe_s = sample.host_receive_s
+                self.clock.add(sample)
 
     def stats(self) -> dict[str, Any]:
         base = self.base
