@@ -218,3 +218,104 @@ def test_real_base_moves_5_cm_and_back() -> None:
             assert base.clock_offset_us is not None
 
     run(body, timeout_s=30.0)
+
+
+# --- pairing, reboot, link loss -----------------------------------------------------
+
+
+async def _raw_central(air: VirtualAir, sim: RobotBaseSimulator) -> tuple[object, object, object, list[bytes]]:
+    """A second BLE central on the same air that knows the protocol but not the key: (connection, rx, tx, received)."""
+    from bumble.device import Peer
+
+    from drivers.robot_base.protocol import NUS_RX_UUID, NUS_TX_UUID
+
+    device = air.new_device("intruder")
+    await device.power_on()
+    seen: asyncio.Future = asyncio.get_running_loop().create_future()
+    device.on("advertisement", lambda adv: seen.done() or seen.set_result(adv.address))
+    await device.start_scanning()  # connect to the address as advertised (its type matters to the controller)
+    address = await seen
+    await device.stop_scanning()
+    connection = await device.connect(address, timeout=5.0)
+    peer = Peer(connection)
+    await peer.discover_services()
+    for service in peer.services:
+        await service.discover_characteristics()
+    [rx] = peer.get_characteristics_by_uuid(UUID(NUS_RX_UUID))
+    [tx] = peer.get_characteristics_by_uuid(UUID(NUS_TX_UUID))
+    received: list[bytes] = []
+    await tx.subscribe(lambda value: received.append(bytes(value)))
+    return connection, rx, tx, received
+
+
+from bumble.core import UUID  # noqa: E402
+
+
+def test_an_unpaired_second_central_is_refused_gets_no_telemetry_and_the_rig_keeps_control() -> None:
+    from drivers.robot_base.protocol import Heartbeat, MoveBy as Move, Nack, NackReason, decode, encode
+
+    async def body() -> None:
+        air, motion = VirtualAir(), CommandedBase()
+        async with RobotBaseSimulator(air, motion=motion) as sim:
+            async with RobotBase(RobotBaseConfig(), backend=air.bleak_backend()) as base:
+                connection, rx, _tx, received = await _raw_central(air, sim)
+                assert len(sim.device.connections) == 2
+                for seq, msg in enumerate((Heartbeat(1), Move(0.05, 0.1, 0.5), Stop()), start=1):
+                    await rx.write_value(encode(msg, seq), with_response=False)
+                await wait_for(lambda: len(received) >= 3, 2.0, "three NACKs to the intruder")
+                await asyncio.sleep(0.3)  # 6 telemetry periods: none of them may reach the intruder
+                frames = [decode(f) for f in received]
+                by_seq = {f.seq: f.message for f in frames}
+                assert by_seq == {seq: Nack(t, NackReason.NOT_AUTHENTICATED) for seq, t in ((1, 0x04), (2, 0x02), (3, 0x03))}
+                await asyncio.sleep(0.1)
+                assert sim.firmware.physics.position_m == 0.0 and sim.firmware.physics.at_rest  # logged, refused, not obeyed
+                # the rig, meanwhile, still drives the base and reads its telemetry
+                await base.move_by(0.02, 0.1)
+                sample = await base.wait_until_idle(3.0)
+                assert sample.position_from_start_m == pytest.approx(0.02, abs=1e-3)
+                assert len(received) == 3
+                await connection.disconnect()
+
+    run(body)
+
+
+def test_a_wrong_pairing_key_is_one_clear_error_and_nothing_is_retried() -> None:
+    async def body() -> None:
+        air = VirtualAir()
+        async with RobotBaseSimulator(air, pairing_key=b"k" * 32) as sim:
+            with pytest.raises(RigError, match=r"^robot base lidar-rig-base: pairing refused \(wrong key\?\)$"):
+                await RobotBase(RobotBaseConfig(pairing_key=b"w" * 32), backend=air.bleak_backend()).connect()
+            assert sim.connection_count == 1  # a refusal is final: no back-off loop against the base
+            # no key at all: the base stays silent, and the error says why that may be
+            with pytest.raises(RigError, match="no telemetry .*is a pairing key needed"):
+                await RobotBase(RobotBaseConfig(command_timeout_s=0.2), backend=air.bleak_backend(pairing_key=None)).connect()
+            async with RobotBase(RobotBaseConfig(pairing_key=b"k" * 32), backend=air.bleak_backend()) as base:
+                await base.move_by(0.01, 0.1)
+
+    run(body)
+
+
+def test_a_rebooted_base_sets_loss_reason_and_latches_a_fault() -> None:
+    async def body() -> None:
+        async with rig(RobotBaseConfig(backoff_initial_s=0.1)) as (base, sim, _motion):
+            await asyncio.sleep(0.3)
+            assert base.loss_reason is None
+            await sim.reboot()
+            await wait_for(lambda: base.loss_reason is not None, 6.0, "loss_reason")
+            assert base.loss_reason.startswith("base rebooted: device clock went back 1")  # 12.5 s offset + uptime
+            assert base.reconnect_count == 1 and base.fault_reason is not None
+            with pytest.raises(RigError, match="base rebooted"):
+                await base.move_by(0.01, 0.1)
+
+    run(body)
+
+
+def test_an_exhausted_reconnect_budget_sets_loss_reason() -> None:
+    async def body() -> None:
+        config = RobotBaseConfig(backoff_initial_s=0.05, backoff_max_s=0.05, scan_timeout_s=0.2, connect_attempts=2)
+        async with rig(config) as (base, sim, _motion):
+            await sim.drop_link(advertise_again_after_s=60.0)
+            await wait_for(lambda: base.loss_reason is not None, 5.0, "loss_reason")
+            assert base.loss_reason.startswith("link lost: not reconnected after 2 attempts")
+
+    run(body)

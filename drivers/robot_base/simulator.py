@@ -629,7 +629,8 @@ class RobotBaseSimulator:
     def _on_write(self, connection: Connection, value: bytes) -> None:
         """RX characteristic write: deliver to the firmware after the uplink delay, in order."""
         now = self.now()
-        self._inbox_ready_s = max(self._inbox_ready_s, now + self.uplink_delay.sample())
+        # strictly later than the previous frame: asyncio does not order timers that are due at the same instant
+        self._inbox_ready_s = max(self._inbox_ready_s + 1e-6, now + self.uplink_delay.sample())
         asyncio.get_running_loop().call_later(self._inbox_ready_s - now, self._deliver, connection, bytes(value))
 
     def _deliver(self, connection: Connection, data: bytes) -> None:
