@@ -114,7 +114,7 @@ class SimDefects:
     watchdog_extra_s: float = 0.0  # the watchdog trips this much later than its 300 ms
     unknown_type_as_bad_length: bool = False  # base->host types sent to the base NACKed BAD_LENGTH (v1's bug)
     clock_step_back_us: int = 0  # the device clock steps back once by this much ...
-    clock_step_back_at_s: float = 1.5  # ... this long (true time) after power-on
+    clock_step_back_after_heartbeats: int = 5  # ... when this many heartbeats have been obeyed
     ack_delay_s: float = 0.0  # ACK/NACK notified this much later
     late_braking: bool = False  # v1's travel-limit braking: starts a tick late, overshoots by about v·10 ms
     accept_unauthenticated: bool = False  # any central may command and gets telemetry
@@ -236,6 +236,8 @@ class BaseFirmware:
         self.controller: object | None = None  # the authenticated connection
         self._nonces: dict[object, bytes] = {}
         self._start_true_s = start_true_s
+        self._heartbeats = 0
+        self._stepped_back_s = 0.0
         self._epoch_dev_s = float(clock.device_time(start_true_s)) if physics is not None else 0.0
         self.faults = Fault.NONE
         self.state = BaseState.IDLE
@@ -257,11 +259,7 @@ class BaseFirmware:
 
     def device_s(self, true_s: float) -> float:
         """The device clock: time since boot plus the crystal's offset and drift (and an injected step back)."""
-        t = float(self.clock.device_time(true_s)) - self._epoch_dev_s
-        d = self.defects
-        if d.clock_step_back_us and true_s - self._start_true_s >= d.clock_step_back_at_s:
-            t -= d.clock_step_back_us * 1e-6
-        return t
+        return float(self.clock.device_time(true_s)) - self._epoch_dev_s - self._stepped_back_s
 
     def device_us(self, true_s: float) -> int:
         return max(int(round(self.device_s(true_s) * 1e6)), 0)
@@ -328,6 +326,9 @@ class BaseFirmware:
         return [(frame.seq, Ack(int(msg.TYPE)))]
 
     def _on_heartbeat(self, seq: int, msg: Heartbeat, true_s: float) -> list[tuple[int, Message]]:
+        self._heartbeats += 1
+        if self.defects.clock_step_back_us and self._heartbeats == self.defects.clock_step_back_after_heartbeats:
+            self._stepped_back_s = self.defects.clock_step_back_us * 1e-6
         self._last_heartbeat_dev_s = self.device_s(true_s)
         self.log.last_heartbeat_true_s = true_s
         if not self.answer_heartbeats:

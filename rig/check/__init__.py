@@ -17,6 +17,8 @@ from collections.abc import Callable
 
 # name: (help, module, name of its add-arguments function, name of its runner)
 _TABLE: dict[str, tuple[str, str, str, str]] = {
+    "base": ("robot base over BLE: frames, NACKs, pairing, telemetry, clock, watchdog, limits (moves it ≤ 0.1 m, slowly)",
+             "rig.check.base", "add_arguments", "check_base"),
 }
 
 
