@@ -116,7 +116,7 @@ class SimDefects:
     clock_step_back_us: int = 0  # the device clock steps back once by this much ...
     clock_step_back_after_heartbeats: int = 5  # ... when this many heartbeats have been obeyed
     ack_delay_s: float = 0.0  # ACK/NACK notified this much later
-    late_braking: bool = False  # v1's travel-limit braking: starts a tick late, overshoots by about v·10 ms
+    late_braking: bool = False  # v1's travel-limit braking: starts a tick late, overshoots by v·10 ms to v·20 ms
     accept_unauthenticated: bool = False  # any central may command and gets telemetry
     ignore_speed_limit: bool = False  # speeds beyond the firmware's 0.5 m/s are accepted
 
@@ -461,8 +461,8 @@ class BaseFirmware:
         a = self.config.limits.max_accel_m_s2
         lo, hi = self.travel_window_m
         ahead = hi - self.odometry_m if v > 0 else self.odometry_m - lo
-        if self.defects.late_braking:  # v1: no look-ahead tick, plain braking
-            if v * v / (2 * a) >= ahead:
+        if self.defects.late_braking:  # v1: decides on the odometry of the tick before, no look-ahead, plain braking
+            if v * v / (2 * a) >= ahead + abs(v) * dt:
                 self.latch_fault(Fault.TRAVEL_LIMIT, self._last_tick_true_s)
             return
         if abs(v) * dt + v * v / (2 * a) >= ahead:
