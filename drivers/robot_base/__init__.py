@@ -6,6 +6,6 @@
 * :mod:`.bumble_backend` – a bleak backend over an in-process bumble link
 """
 
-from drivers.robot_base.driver import BleakBackendClasses, RobotBase, RobotBaseConfig, TelemetrySample
+from drivers.robot_base.driver import BleakBackendClasses, PairingRefused, RobotBase, RobotBaseConfig, TelemetrySample
 
-__all__ = ["BleakBackendClasses", "RobotBase", "RobotBaseConfig", "TelemetrySample"]
+__all__ = ["BleakBackendClasses", "PairingRefused", "RobotBase", "RobotBaseConfig", "TelemetrySample"]

@@ -55,6 +55,7 @@ from drivers.robot_base.protocol import (
     Stop,
     Telemetry,
     auth_mac,
+    crc16_ccitt,
     decode,
     encode,
 )
@@ -264,7 +265,7 @@ def _is(reply: _Reply | None, kind: type, reason: NackReason | None = None) -> b
 
 def _said(reply: _Reply | None) -> str:
     if reply is None:
-        return "no reply"
+        return f"no reply within {REPLY_TIMEOUT_S:g} s"
     m = reply.message
     if isinstance(m, Nack):
         return f"NACK {m.reason.name}"
@@ -376,31 +377,32 @@ async def _commands(run: _Run, refusals: dict[str, _Reply | None]) -> None:
     await asyncio.sleep(0.25)
     here = (await l.position()).position_m
     run.start_m = here
-    got: dict[str, object] = {
+    got: dict[str, _Reply | None] = {
         "CLEAR_FAULTS": await l.request(ClearFaults()),
         "SET_TRAVEL_LIMIT ±0.15 m": await l.request(SetTravelLimit(here - WINDOW_M, here + WINDOW_M)),
         "SET_VELOCITY 0": await l.request(SetVelocity(0.0, 0.5)),
         "STOP": await l.request(Stop()),
     }
-    hb = await l.heartbeat()
-    got["HEARTBEAT"] = hb if hb is not None and isinstance(hb.message, HeartbeatReply) else None
+    wrong = [f"{k}: {_said(r)}" for k, r in got.items() if not _is(r, Ack)]
+    if not _is(hb := await l.heartbeat(), HeartbeatReply):
+        wrong.append(f"HEARTBEAT: {_said(hb)}")
     before = time.monotonic()
-    got["MOVE_BY 0 mm"] = await l.request(MoveBy(0.0, CHECK_SPEED_M_S, 0.5))
+    moves = {"MOVE_BY 0 mm": await l.request(MoveBy(0.0, CHECK_SPEED_M_S, 0.5))}
     await asyncio.sleep(0.15)
     moved = [m for m in l.frames_since(before) if m.state != BaseState.IDLE]
-    got["MOVE_BY +5 mm, accel 0 (= maximum)"] = await l.request(MoveBy(0.005, CHECK_SPEED_M_S, 0.0))
+    moves["MOVE_BY +5 mm, accel 0 (= maximum)"] = await l.request(MoveBy(0.005, CHECK_SPEED_M_S, 0.0))
     rest = await run.wait_rest(2.0)
-    got["MOVE_BY −5 mm"] = await l.request(MoveBy(-0.005, CHECK_SPEED_M_S, 0.5))
+    moves["MOVE_BY −5 mm"] = await l.request(MoveBy(-0.005, CHECK_SPEED_M_S, 0.5))
     back = await run.wait_rest(2.0)
-    wrong = [f"{k}: {_said(r) if isinstance(r, _Reply) or r is None else r}" for k, r in got.items()
-             if not (k == "HEARTBEAT" and r is not None or _is(r, Ack))]  # type: ignore[arg-type]
+    wrong += [f"{k}: {_said(r)}" for k, r in moves.items() if not _is(r, Ack)]
     if moved:
         wrong.append(f"MOVE_BY 0 left IDLE ({moved[0].state.name})")
     if rest is None or abs(rest.position_m - here - 0.005) > 1e-3:
         wrong.append(f"MOVE_BY +5 mm ended at {'?' if rest is None else f'{(rest.position_m - here) * 1e3:+.2f} mm'}")
     if back is None or abs(back.position_m - here) > 1e-3:
         wrong.append("MOVE_BY −5 mm did not return")
-    run.report.add("§Host → base", COMMANDS, not wrong, "; ".join(wrong) or f"{len(got)} commands ACKed/echoed; MOVE_BY 0 stays IDLE; ±5 mm moves land")
+    run.report.add("§Host → base", COMMANDS, not wrong, "; ".join(wrong) or
+                   f"{len(got) + len(moves)} commands ACKed, HEARTBEAT echoed; MOVE_BY 0 stays IDLE; ±5 mm moves land")
 
 
 async def _bad_frames(run: _Run) -> None:
@@ -418,8 +420,6 @@ async def _bad_frames(run: _Run) -> None:
     cases.append(("STOP + 1 byte", encode(Stop(), s2) + b"\x00", s2, int(MsgType.STOP), NackReason.BAD_LENGTH))
     s3 = l.next_seq()
     body = bytes([0x42, s3])
-    from drivers.robot_base.protocol import crc16_ccitt
-
     cases.append(("unknown type 0x42", body + crc16_ccitt(body).to_bytes(2, "little"), s3, 0x42, NackReason.UNKNOWN_TYPE))
     samples: dict[MsgType, Message] = {
         MsgType.ACK: Ack(int(MsgType.STOP)), MsgType.NACK: Nack(int(MsgType.STOP), NackReason.LIMIT),
