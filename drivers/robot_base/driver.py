@@ -82,8 +82,12 @@ class PairingRefused(RigError):
 
 
 REBOOT_CLOCK_TOLERANCE_S = 1.0
-"""A telemetry device time this far behind the last one (or behind the clock estimate) means the base rebooted.
-The base's u48 µs clock never wraps in practice (8.9 years), and its offset estimate errs by milliseconds."""
+"""A telemetry device time this far behind the previous frame's means the base rebooted: the base's u48 µs
+clock never wraps in practice (8.9 years) and never steps back while powered, and both stamps are the base's,
+so a busy host cannot fake it."""
+REBOOT_PREDICTION_TOLERANCE_S = 10.0
+"""... or this far behind where the clock estimate predicts it (host arrival + offset): catches a reboot hidden by
+a reconnect that took longer than the base had been up; generous, since a stalled host loop delays arrivals."""
 
 
 @dataclass(frozen=True)
@@ -424,14 +428,15 @@ class RobotBase:
 
         Compared with the last telemetry and with the clock estimate, so that a
         reboot is seen even after a long reconnect. Latches a fault (the start
-        position is meaningless now) and sets :attr:`loss_reason`.
+        position is meaningless now) and sets :attr:`loss_reason`; the rebooted
+        base's telemetry is not delivered (its positions belong to another origin).
         """
         assert self.latest is not None
         now_us = telemetry.device_time_us
         back_s = (self.latest.telemetry.device_time_us - now_us) / 1e6
         offset = self.clock_offset_us
         behind_s = 0.0 if offset is None else (host_receive_ns / 1000 + offset - now_us) / 1e6
-        if max(back_s, behind_s) <= REBOOT_CLOCK_TOLERANCE_S:
+        if back_s <= REBOOT_CLOCK_TOLERANCE_S and behind_s <= REBOOT_PREDICTION_TOLERANCE_S:
             return False
         if self.loss_reason is None:
             went_back = back_s if back_s > REBOOT_CLOCK_TOLERANCE_S else behind_s

@@ -226,9 +226,13 @@ async def _find(backend: BleakBackendClasses | None, address: str | None, name: 
             return name in (adv.local_name, device.name)  # type: ignore[attr-defined]
         return NUS_SERVICE_UUID in adv.service_uuids  # type: ignore[attr-defined]
 
-    device = await BleakScanner.find_device_by_filter(
-        matches, timeout=timeout_s, service_uuids=None if wanted else [NUS_SERVICE_UUID], backend=backend.scanner if backend else None
-    )
+    try:
+        device = await BleakScanner.find_device_by_filter(
+            matches, timeout=timeout_s, service_uuids=None if wanted else [NUS_SERVICE_UUID], backend=backend.scanner if backend else None
+        )
+    except Exception as exc:  # bleak's platform backends fail differently per missing layer (adapter, D-Bus, BlueZ)
+        text = (str(exc).strip() or type(exc).__name__).splitlines()[0]
+        raise RigError(f"robot base: cannot scan for it over Bluetooth: {type(exc).__name__}: {text}") from None
     if device is None:
         raise RigError(f"robot base {address or name or 'with the Nordic UART service'}: not found within {timeout_s:g} s of scanning")
     return device
@@ -663,7 +667,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--name", default="lidar-rig-base", help="advertised name of the base (default: %(default)s)")
-    where.add_argument("--address", help="BLE address of the base (overrides --name)")
+    where.add_argument("--address", help="BLE address of the base (instead of --name)")
     parser.add_argument("--sim", action="store_true", help="run against the bumble simulator instead of a real base")
     parser.add_argument("--key-file", type=Path, help=f"this rig's 32-byte pairing key (raw, or 64 hex digits); default: ${KEY_ENV} (hex)")
     parser.add_argument("--scan-timeout", type=float, default=5.0, help="seconds to scan for the base (default: %(default)s)")
