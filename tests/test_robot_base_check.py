@@ -18,27 +18,19 @@ from rig.check.results import ConformanceReport
 from rig.errors import RigError
 
 
-def run_check(config: RobotBaseSimConfig = RobotBaseSimConfig(), key: bytes = SIM_PAIRING_KEY) -> ConformanceReport:
-    async def body() -> ConformanceReport:
-        air = VirtualAir()
-        async with RobotBaseSimulator(air, config) as sim:
-            async with asyncio.timeout(60.0):
-                return await check.check_robot_base(air.bleak_backend(), name=sim.config.name, key=key)
+async def check_sim(config: RobotBaseSimConfig = RobotBaseSimConfig(), key: bytes = SIM_PAIRING_KEY) -> ConformanceReport:
+    air = VirtualAir()  # one air per simulator: runs side by side do not hear each other
+    async with RobotBaseSimulator(air, config) as sim:
+        async with asyncio.timeout(90.0):
+            return await check.check_robot_base(air.bleak_backend(), name=sim.config.name, key=key)
 
-    return asyncio.run(body())
+
+def run_check(config: RobotBaseSimConfig = RobotBaseSimConfig(), key: bytes = SIM_PAIRING_KEY) -> ConformanceReport:
+    return asyncio.run(check_sim(config, key))
 
 
 def failed(report: ConformanceReport) -> list[str]:
     return [r.what for r in report.failures()]
-
-
-def test_the_simulator_passes_every_clause() -> None:
-    report = run_check()
-    assert [r.what for r in report.results] == list(check.CLAUSES)
-    assert failed(report) == [], [(r.what, r.detail) for r in report.failures()]
-    assert report.exit_code() == 0
-    travel = next(r for r in report.results if r.what == check.TRAVEL_LIMIT)
-    assert "0.20 m/s" in travel.detail
 
 
 DEFECTS = [
@@ -53,9 +45,30 @@ DEFECTS = [
 ]
 
 
-@pytest.mark.parametrize(("defects", "overrides", "clause"), DEFECTS, ids=[c for _, _, c in DEFECTS])
-def test_each_injected_defect_fails_exactly_the_clause_that_names_it(defects: SimDefects, overrides: dict, clause: str) -> None:
-    report = run_check(RobotBaseSimConfig(defects=defects, **overrides))
+@pytest.fixture(scope="module")
+def reports() -> dict[str, ConformanceReport]:
+    """The conforming simulator and each defective one, checked side by side (each run mostly waits on its base)."""
+    configs = {"conforming": RobotBaseSimConfig()}
+    configs |= {clause: RobotBaseSimConfig(defects=d, **o) for d, o, clause in DEFECTS}
+
+    async def all_of_them() -> list[ConformanceReport]:
+        return await asyncio.gather(*(check_sim(c) for c in configs.values()))
+
+    return dict(zip(configs, asyncio.run(all_of_them())))
+
+
+def test_the_simulator_passes_every_clause(reports: dict[str, ConformanceReport]) -> None:
+    report = reports["conforming"]
+    assert [r.what for r in report.results] == list(check.CLAUSES)
+    assert failed(report) == [], [(r.what, r.detail) for r in report.failures()]
+    assert report.exit_code() == 0
+    travel = next(r for r in report.results if r.what == check.TRAVEL_LIMIT)
+    assert "0.20 m/s" in travel.detail
+
+
+@pytest.mark.parametrize("clause", [c for _, _, c in DEFECTS])
+def test_each_injected_defect_fails_exactly_the_clause_that_names_it(reports: dict[str, ConformanceReport], clause: str) -> None:
+    report = reports[clause]
     assert failed(report) == [clause], [(r.what, r.detail) for r in report.failures()]
     assert report.exit_code() == 1
 
