@@ -164,6 +164,7 @@ class RobotBase:
         self._seq = 0
         self._origin_m: float | None = None
         self._first_telemetry = asyncio.Event()
+        self._first_reply = asyncio.Event()  # a heartbeat came back: the base's watchdog is fed, motion may start
         self._guard_tripped = False
         self._closing = False
         self._link_error: str | None = None
@@ -178,7 +179,7 @@ class RobotBase:
         await self.close()
 
     async def connect(self) -> None:
-        """Find and connect to the base, then wait for telemetry to fix the start position."""
+        """Find, connect and pair, then wait for telemetry to fix the start position and for a heartbeat reply."""
         self._closing = False
         await self._connect_with_backoff()
         self._start_heartbeat()
@@ -186,10 +187,12 @@ class RobotBase:
         try:
             async with asyncio.timeout(self.config.command_timeout_s * 4):
                 await self._first_telemetry.wait()
+                await self._first_reply.wait()  # else a command sent at once could beat the first heartbeat (NO_HEARTBEAT)
         except TimeoutError:
             await self.close()
+            what = "heartbeat reply" if self._first_telemetry.is_set() else "telemetry"
             hint = "" if self._pairing_key() else " (a paired base sends telemetry only after pairing: is a pairing key needed?)"
-            raise RigError(f"robot base {self._target()}: connected but no telemetry within {self.config.command_timeout_s * 4} s{hint}") from None
+            raise RigError(f"robot base {self._target()}: connected but no {what} within {self.config.command_timeout_s * 4} s{hint}") from None
 
     async def close(self) -> None:
         """Stop the base, stop heartbeating and disconnect; safe to call twice."""
@@ -363,6 +366,7 @@ class RobotBase:
             log.debug("robot base: heartbeat reply seq %d matches no heartbeat sent", seq)
             return
         self._last_reply_us = host_receive_us
+        self._first_reply.set()
         self.clock_samples.append(ProbeSample(sent_us / 1e6, reply.base_rx_us / 1e6, reply.base_tx_us / 1e6, host_receive_us / 1e6))
 
     def _best_probe(self) -> ProbeSample | None:
