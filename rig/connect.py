@@ -178,7 +178,7 @@ def robot_base_config(profile: RigProfile, travel_limits_m: tuple[float, float] 
         lo, hi = max(lo, travel_limits_m[0]), min(hi, travel_limits_m[1])
     return RobotBaseConfig(name=b.name, address=b.address, max_speed_m_s=b.max_speed_m_s,
                            max_accel_m_s2=b.max_accel_m_s2, travel_limits_m=(lo, hi),
-                           base_stop_decel_m_s2=b.stop_decel_m_s2)
+                           base_stop_decel_m_s2=b.stop_decel_m_s2, pairing_key=profile.pairing_key_bytes)
 
 
 def ble_transport(places: SearchPlaces) -> str:

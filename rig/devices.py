@@ -88,6 +88,8 @@ class ProbeSettings:
     probe_timeout_s: float = 5.0
     """Each probe's own limit (first frame, command reply, BLE connect)."""
     ble_scan_timeout_s: float = 3.0
+    pairing_key: bytes | None = field(default=None, repr=False)
+    """The rig profile's key: a paired base answers only the rig it is paired with."""
 
     def __post_init__(self) -> None:
         if not 0 < self.probe_timeout_s <= 30:
@@ -327,7 +329,7 @@ async def scan_robot_bases(backend: BleakBackendClasses | None,
 
 
 async def probe_robot_base(backend: BleakBackendClasses | None, address: str, name: str | None,
-                           timeout_s: float) -> DeviceProbe:
+                           timeout_s: float, pairing_key: bytes | None = None) -> DeviceProbe:
     """Connect with the robot-base driver, wait for telemetry and a heartbeat reply, disconnect.
 
     Connecting never moves the base: the driver only heartbeats, and sends STOP on close.
@@ -336,7 +338,7 @@ async def probe_robot_base(backend: BleakBackendClasses | None, address: str, na
 
     probe = DeviceProbe(name or "robot base", KIND_BASE, address, "n/a",
                         ProbeStatus.ERROR, "", None)
-    config = RobotBaseConfig(name=None, address=address, scan_timeout_s=timeout_s,
+    config = RobotBaseConfig(name=None, address=address, scan_timeout_s=timeout_s, pairing_key=pairing_key,
                              connect_timeout_s=timeout_s, connect_attempts=1)
     base = RobotBase(config, backend=backend)
     t0 = time.perf_counter()
@@ -351,7 +353,7 @@ async def probe_robot_base(backend: BleakBackendClasses | None, address: str, na
         probe.result = str(exc) or f"no telemetry and heartbeat reply within {4 * timeout_s:g} s"
         await _close_quietly(base)
         return probe
-    rtt_ms = min(s.round_trip_us for s in base.clock_samples) / 1e3
+    rtt_ms = (base.round_trip_us or 0.0) / 1e3
     telemetry = base.latest.telemetry if base.latest is not None else None
     await _close_quietly(base)
     probe.latency_ms = round(rtt_ms, 2)
@@ -381,7 +383,8 @@ async def probe_robot_bases(backend: BleakBackendClasses | None, settings: Probe
         return [], [f"no robot base: {exc}"]
     except TimeoutError:
         return [], [f"no robot base: the BLE scan did not finish within {settings.ble_scan_timeout_s + GUARD_GRACE_S:g} s"]
-    probes = [await probe_robot_base(backend, device.address, adv.local_name or device.name, settings.probe_timeout_s)
+    probes = [await probe_robot_base(backend, device.address, adv.local_name or device.name, settings.probe_timeout_s,
+                                     settings.pairing_key)
               for device, adv in found]
     notes = [] if found else [f"no robot base advertising {ROBOT_BASE_NAME!r} or the Nordic UART service "
                               f"in a {settings.ble_scan_timeout_s:g} s BLE scan"]
@@ -494,8 +497,9 @@ def cli_devices(args: argparse.Namespace) -> int:
     from rig.run import choose_device_set
 
     scan = args.scan_timeout if args.scan_timeout is not None else (1.0 if args.sim else 3.0)
-    settings = ProbeSettings(probe_timeout_s=args.timeout, ble_scan_timeout_s=scan)
     device_set = choose_device_set(args.sim, args.rig)
+    settings = ProbeSettings(probe_timeout_s=args.timeout, ble_scan_timeout_s=scan,
+                             pairing_key=device_set.profile.pairing_key_bytes)
     report = asyncio.run(probe_device_set(device_set, settings))
     if args.write_profile:
         written = write_profile(Path(args.write_profile), report, device_set.profile, args.force)

@@ -86,7 +86,7 @@ class SimulatedWorld:
         """Start everything (L515 first: its start fixes scene time 0), yield, stop everything."""
         from drivers.l515.simulator import L515SimConfig, L515Simulator
         from drivers.robot_base.bumble_backend import VirtualAir
-        from drivers.robot_base.simulator import RobotBaseSimConfig, RobotBaseSimulator
+        from drivers.robot_base.simulator import SIM_PAIRING_KEY, RobotBaseSimConfig, RobotBaseSimulator
         from drivers.sim.clock import DeviceClock
         from drivers.sim.motion import CommandedBase
         from drivers.sim.people import PersonConfig
@@ -108,7 +108,8 @@ class SimulatedWorld:
             stack.callback(x4m05.close)
             air = VirtualAir()
             base_config = RobotBaseSimConfig(name=profile.robot_base.name or RobotBaseSimConfig.name)
-            robot_base = RobotBaseSimulator(air, base_config, motion=motion, time_source=l515.true_time)
+            robot_base = RobotBaseSimulator(air, base_config, motion=motion, time_source=l515.true_time,
+                                            pairing_key=profile.pairing_key_bytes or SIM_PAIRING_KEY)
             await robot_base.start()
             try:
                 yield cls(scene, motion, l515, x4m05, air, robot_base, profile)

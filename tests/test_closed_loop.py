@@ -123,7 +123,8 @@ async def observe_drive() -> Observation:
         camera = L515(L515Config(serial=sim.l515.serial, queue_size=1024, frame_timeout_s=2.0), context=sim.l515.context)
         camera.start()
         try:
-            async with RobotBase(RobotBaseConfig(), backend=sim.air.bleak_backend()) as base:
+            async with RobotBase(RobotBaseConfig(pairing_key=sim.profile.pairing_key_bytes),
+                                 backend=sim.air.bleak_backend()) as base:
                 await asyncio.sleep(STILL_S)
                 drive = await drive_back_and_stop(sim, base)
                 await asyncio.sleep(STILL_S)

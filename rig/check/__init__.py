@@ -19,6 +19,8 @@ from collections.abc import Callable
 _TABLE: dict[str, tuple[str, str, str, str]] = {
     "x4m05": ("X4M05 ESP32-S3 firmware against drivers/x4m05/PROTOCOL.md (--port, --usb-serial or --sim)",
               "rig.check.x4m05", "add_arguments", "check_x4m05"),
+    "base": ("robot base over BLE: frames, NACKs, pairing, telemetry, clock, watchdog, limits (moves it ≤ 0.1 m, slowly)",
+             "rig.check.base", "add_arguments", "check_base"),
 }
 
 
