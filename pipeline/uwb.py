@@ -24,7 +24,6 @@ import json
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy import signal
 
 from pipeline import respiration
 

@@ -134,14 +134,15 @@ def sha256_of(path: Path) -> str:
 
 def recording_duration_s(path: Path) -> float | None:
     """First to last message time from the MCAP summary statistics (None if it has none)."""
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
+
+    from rig.recording import READ_ERRORS
 
     with open(path, "rb") as stream:
         try:
             summary = make_reader(stream).get_summary()
-        except McapError as exc:
-            raise RigError(f"{path}: corrupt MCAP ({exc})") from exc
+        except READ_ERRORS as exc:
+            raise RigError(f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})") from None
     stats = summary.statistics if summary is not None else None
     if stats is None or stats.message_count == 0:
         return None

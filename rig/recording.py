@@ -18,6 +18,8 @@ can be re-synchronised later. Foxglove orders and plots by ``log_time``.
 from __future__ import annotations
 
 import json
+import logging
+import struct
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -28,7 +30,12 @@ import numpy as np
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.reader import SeekingReader, make_reader
+from mcap.records import Chunk
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import CRCValidationError, breakup_chunk
+from mcap.data_stream import ReadDataStream
+import zstandard
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import register_schema
@@ -37,6 +44,8 @@ from scipy.spatial.transform import Rotation
 from rig.errors import RigError
 from rig.format import FRAME_LIDAR, FRAME_WORLD, META_DEPTH_UNIT, META_SENSOR, PROFILE, topics
 from rig.format.messages import CameraCalibration, FrameTransform, RawImage
+
+log = logging.getLogger(__name__)
 
 # Chunks of ~1 MiB hold ~2 s of 320×240 depth after zstd: small enough that a killed
 # writer loses little, large enough to compress well.
@@ -249,6 +258,78 @@ def _open(path: Path) -> BinaryIO:
     return stream
 
 
+READ_ERRORS = (McapError, EOFError, struct.error, ValueError, OSError, zstandard.ZstdError, UnicodeDecodeError)
+"""What a damaged or truncated file raises inside the mcap library (a short file: OSError from a seek)."""
+
+
+@dataclass(frozen=True)
+class Damage:
+    """One chunk of a recording that cannot be read (CRC mismatch, bad compression, cut short)."""
+
+    path: Path
+    start_ns: int
+    end_ns: int
+    offset: int | None
+    """Byte offset of the chunk record, when the summary gives it."""
+    reason: str
+
+    def line(self) -> str:
+        where = f" at byte {self.offset}" if self.offset is not None else ""
+        return (f"{self.path}: chunk{where} damaged ({self.reason}): messages from {_iso(self.start_ns)} to "
+                f"{_iso(self.end_ns)} ({(self.end_ns - self.start_ns) / 1e9:.2f} s) are skipped")
+
+
+def _iso(ns: int) -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(ns / 1e9)) + f".{ns % 1_000_000_000 // 1_000_000:03d}Z"
+
+
+def iter_checked_messages(path: str | Path, wanted: list[str] | None = None, decode: bool = False,
+                          damage: list[Damage] | None = None) -> Iterator[tuple[Any, Any, Any, Any]]:
+    """(schema, channel, message, decoded or None) chunk by chunk in file order, every chunk's CRC checked.
+
+    A damaged chunk is skipped, logged as one line naming its time range, and appended to ``damage``;
+    the rest of the file is read. A file without a summary (a killed writer) is a one-line RigError
+    pointing at ``rig recover``.
+    """
+    path = Path(path)
+    with _open(path) as stream:
+        try:
+            summary = SeekingReader(stream).get_summary()
+        except READ_ERRORS as exc:
+            raise RigError(f"{path}: corrupt MCAP ({type(exc).__name__}: {exc}); try `rig recover {path}`") from None
+        if summary is None:
+            raise RigError(f"{path}: MCAP has no summary (killed writer?); run `rig recover {path}`")
+        channels = {cid: ch for cid, ch in summary.channels.items() if wanted is None or ch.topic in wanted}
+        factories = decoders() if decode else []
+        cache: dict[int, Any] = {}
+
+        def decoder(channel: Any) -> Any:
+            if channel.id not in cache:
+                schema = summary.schemas.get(channel.schema_id)
+                cache[channel.id] = next((d for f in factories
+                                          if (d := f.decoder_for(channel.message_encoding, schema)) is not None), None)
+            return cache[channel.id]
+
+        for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            if not set(index.message_index_offsets) & set(channels):
+                continue
+            try:
+                stream.seek(index.chunk_start_offset + 1 + 8)
+                records = breakup_chunk(Chunk.read(ReadDataStream(stream)), validate_crc=True)
+            except (CRCValidationError, *READ_ERRORS) as exc:
+                hurt = Damage(path, index.message_start_time, index.message_end_time, index.chunk_start_offset,
+                              f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": "))
+                log.warning("%s", hurt.line())
+                if damage is not None:
+                    damage.append(hurt)
+                continue
+            for record in records:
+                if isinstance(record, McapMessage) and record.channel_id in channels:
+                    channel = channels[record.channel_id]
+                    fn = decoder(channel) if decode else None
+                    yield summary.schemas.get(channel.schema_id), channel, record, (fn(record.data) if fn else None)
+
+
 def read_info(path: str | Path) -> RecordingInfo:
     """Topics, message counts and metadata, from the summary (fast)."""
     path = Path(path)
@@ -259,8 +340,8 @@ def read_info(path: str | Path) -> RecordingInfo:
             info = RecordingInfo(path=path)
             for m in reader.iter_metadata():
                 info.metadata[m.name] = _parse_metadata(m.metadata)
-        except McapError as exc:
-            raise RigError(f"{path}: corrupt MCAP ({exc}); try `rig recover`") from exc
+        except READ_ERRORS as exc:
+            raise RigError(f"{path}: corrupt MCAP ({type(exc).__name__}: {exc}); try `rig recover`") from None
         if summary is None:
             raise RigError(f"{path}: MCAP has no summary (killed writer?); run `rig recover {path}`")
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
@@ -296,10 +377,12 @@ def _decode_depth(msg: RawImage, unit: float, where: str) -> np.ndarray:
     return raw[:, : msg.width].astype(np.float32) * np.float32(unit)
 
 
-def iter_depth_frames(path: str | Path, with_truth: bool = True) -> Iterator[DepthFrame]:
+def iter_depth_frames(path: str | Path, with_truth: bool = True,
+                      damage: list[Damage] | None = None) -> Iterator[DepthFrame]:
     """Depth frames in capture order, each with the latest intrinsics, pose and truth.
 
-    A file without depth or without calibration raises a one-line RigError.
+    A file without depth or without calibration raises a one-line RigError; a damaged chunk is
+    skipped and named (:func:`iter_checked_messages`, appended to ``damage``).
     """
     path = Path(path)
     info = read_info(path)
@@ -311,37 +394,35 @@ def iter_depth_frames(path: str | Path, with_truth: bool = True) -> Iterator[Dep
     pose: np.ndarray | None = None
     pending: dict[int, dict[str, Any]] = {}
     index = 0
-    with _open(path) as stream:
-        reader = make_reader(stream, decoder_factories=decoders())
-        try:
-            # File order: the writer puts each frame's calibration, pose and truth before its depth.
-            for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=wanted, log_time_order=False):
-                topic = channel.topic
-                if topic == topics.CALIBRATION:
-                    intrinsics = np.asarray(decoded.K, float).reshape(3, 3)
-                elif topic == topics.TF:
-                    pose = np.eye(4)
-                    r = decoded.rotation
-                    try:
-                        pose[:3, :3] = _matrix_from_quaternion(r.x, r.y, r.z, r.w)
-                    except ValueError as exc:
-                        raise RigError(f"{path}: {topic} before depth frame {index}: {exc}") from exc
-                    pose[:3, 3] = [decoded.translation.x, decoded.translation.y, decoded.translation.z]
-                elif topic == topics.TRUTH:
-                    pending.setdefault(message.log_time, {})["truth"] = decoded
-                elif topic == topics.INSTANCES:
-                    pending.setdefault(message.log_time, {})["instances"] = np.frombuffer(
-                        decoded.data, np.uint8).reshape(decoded.height, decoded.width)
-                elif topic == topics.DEPTH:
-                    where = f"{path}: depth frame {index}"
-                    if intrinsics is None:
-                        raise RigError(f"{where}: no camera calibration before it (topic {topics.CALIBRATION})")
-                    extra = pending.pop(message.log_time, {})
-                    yield DepthFrame(
-                        index=index, stamp_ns=_stamp_ns(decoded.timestamp), depth_m=_decode_depth(decoded, unit, where),
-                        intrinsics=intrinsics, world_from_device=pose, truth=(extra.get("truth") or {}).get("people"),
-                        instances=extra.get("instances"),
-                    )
-                    index += 1
-        except McapError as exc:
-            raise RigError(f"{path}: corrupt MCAP after depth frame {index} ({exc})") from exc
+    try:
+        # File order: the writer puts each frame's calibration, pose and truth before its depth.
+        for _schema, channel, message, decoded in iter_checked_messages(path, wanted, decode=True, damage=damage):
+            topic = channel.topic
+            if topic == topics.CALIBRATION:
+                intrinsics = np.asarray(decoded.K, float).reshape(3, 3)
+            elif topic == topics.TF:
+                pose = np.eye(4)
+                r = decoded.rotation
+                try:
+                    pose[:3, :3] = _matrix_from_quaternion(r.x, r.y, r.z, r.w)
+                except ValueError as exc:
+                    raise RigError(f"{path}: {topic} before depth frame {index}: {exc}") from exc
+                pose[:3, 3] = [decoded.translation.x, decoded.translation.y, decoded.translation.z]
+            elif topic == topics.TRUTH:
+                pending.setdefault(message.log_time, {})["truth"] = decoded
+            elif topic == topics.INSTANCES:
+                pending.setdefault(message.log_time, {})["instances"] = np.frombuffer(
+                    decoded.data, np.uint8).reshape(decoded.height, decoded.width)
+            elif topic == topics.DEPTH:
+                where = f"{path}: depth frame {index}"
+                if intrinsics is None:
+                    raise RigError(f"{where}: no camera calibration before it (topic {topics.CALIBRATION})")
+                extra = pending.pop(message.log_time, {})
+                yield DepthFrame(
+                    index=index, stamp_ns=_stamp_ns(decoded.timestamp), depth_m=_decode_depth(decoded, unit, where),
+                    intrinsics=intrinsics, world_from_device=pose, truth=(extra.get("truth") or {}).get("people"),
+                    instances=extra.get("instances"),
+                )
+                index += 1
+    except READ_ERRORS as exc:
+        raise RigError(f"{path}: corrupt MCAP after depth frame {index} ({type(exc).__name__}: {exc})") from None

@@ -263,3 +263,67 @@ def test_a_report_into_an_unwritable_folder_is_one_line(tmp_path: Path, capsys, 
     assert "/proc/report: cannot write the report there" in _one_line_error(capsys)
     assert cli.main(["report", session.id, "--root", str(tmp_path / "nowhere")]) == 2
     assert "no archive" in _one_line_error(capsys) and not (tmp_path / "nowhere").exists()
+
+
+# -- damaged bytes --------------------------------------------------------------------------------
+def _damaged(tmp_path: Path) -> Path:
+    """A recording of 3 chunks, 10 bytes flipped in the middle one."""
+    k = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
+    path = tmp_path / "damaged.mcap"
+    rng = np.random.default_rng(0)
+    with RecordingWriter(path, chunk_size=40_000) as writer:
+        writer.add_metadata("trial", {"protocol": "seated", "source": "simulator", "sensor": "l515"})
+        for i in range(30):
+            stamp = START_NS + int(i * 1e8)
+            writer.write_calibration(k, 160, 120, stamp)
+            writer.write_depth(rng.integers(7000, 9000, (120, 160)).astype(np.uint16), 0.00025, stamp, sensor="l515")
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    for i in range(10):
+        data[middle + i] ^= 0xA5
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_flipped_bytes_are_named_by_time_range_and_the_rest_is_read(tmp_path: Path, capsys) -> None:
+    from rig.recording import iter_depth_frames
+
+    path = _damaged(tmp_path)
+    damage: list = []
+    frames = list(iter_depth_frames(path, damage=damage))
+    assert len(damage) == 1 and 0 < len(frames) < 30
+    hurt = damage[0]
+    assert hurt.start_ns >= START_NS and hurt.end_ns <= START_NS + int(29 * 1e8)
+    assert not any(hurt.start_ns <= f.stamp_ns <= hurt.end_ns for f in frames)
+    # inspect names it and fails; recover leaves it out and says so; resync refuses to write a copy
+    assert cli.main(["inspect", str(path)]) == 1
+    assert "damaged:" in capsys.readouterr().out
+    assert cli.main(["recover", str(path), "-o", str(tmp_path / "r.mcap")]) == 0
+    out = capsys.readouterr().out
+    assert "1 damaged chunk(s) left out" in out
+    assert read_info(tmp_path / "r.mcap").topics["/lidar/depth"] == len(frames)
+    assert cli.main(["resync", str(path), "-o", str(tmp_path / "s.mcap")]) == 2
+    assert "damaged" in _one_line_error(capsys) and not (tmp_path / "s.mcap").exists()
+
+
+def test_a_file_of_only_the_magic_is_one_line_everywhere(tmp_path: Path, capsys) -> None:
+    path = tmp_path / "magic.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n")
+    for argv in (["inspect", str(path)], ["score", str(path)], ["analyze", str(path)]):
+        assert cli.main(argv) == 2, argv
+        assert str(path) in _one_line_error(capsys)
+
+
+def test_a_report_over_a_tampered_trial_leaves_it_out_and_says_why(tmp_path: Path) -> None:
+    from rig.report import build_report
+
+    root = tmp_path / "rec"
+    with Archive(root) as arch:
+        session = arch.create_session("P07", "seated")
+        trial = arch.add_trial(session.id, _damaged(tmp_path))
+        path = arch.trial_path(trial)
+    data = bytearray(path.read_bytes())
+    data[100] ^= 0xFF  # after cataloguing: the sha256 no longer matches
+    path.write_bytes(bytes(data))
+    page = build_report(session.id, root=root)
+    assert "sha256 differs" in page.read_text()

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,14 +20,15 @@ from typing import Any
 
 import numpy as np
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from rig.errors import RigError
 from rig.format import META_CLOCK_CONFIG, PROFILE, topics
 from rig.outputs import atomic_output
-from rig.recording import _open
+from rig.recording import READ_ERRORS as _FILE_ERRORS
+from rig.recording import Damage, _open
 
 
 @dataclass
@@ -59,6 +59,8 @@ class ScanResult:
     topics: dict[str, TopicScan] = field(default_factory=dict)
     metadata: list[Metadata] = field(default_factory=list)
     attachments: list[Attachment] = field(default_factory=list)
+    damaged: list[Damage] = field(default_factory=list)
+    """Chunks whose CRC or compression failed: their messages are not in the result (nor in a recovered copy)."""
 
     @property
     def span_ns(self) -> tuple[int, int] | None:
@@ -67,7 +69,7 @@ class ScanResult:
         return (min(firsts), max(lasts)) if firsts else None
 
 
-_READ_ERRORS = (McapError, EOFError, struct.error, ValueError, OSError, RuntimeError, MemoryError)
+_READ_ERRORS = (*_FILE_ERRORS, RuntimeError, MemoryError)
 
 
 def scan(path: str | Path, sink: Writer | None = None, keep_times: bool = False,
@@ -78,9 +80,20 @@ def scan(path: str | Path, sink: Writer | None = None, keep_times: bool = False,
     schema_ids: dict[int, int] = {}
     channel_ids = {} if channel_ids is None else channel_ids
     with _open(path) as stream:
-        reader = StreamReader(stream, record_size_limit=1 << 30)
+        # Chunks come whole so each one's CRC is checked: a damaged chunk is left out and named, the rest kept.
+        reader = StreamReader(stream, emit_chunks=True, record_size_limit=1 << 30)
         try:
             for record in reader.records:
+                if isinstance(record, Chunk):
+                    try:
+                        inner = breakup_chunk(record, validate_crc=True)
+                    except (CRCValidationError, *_READ_ERRORS) as exc:
+                        result.damaged.append(Damage(path, record.message_start_time, record.message_end_time, None,
+                                                     f"{type(exc).__name__}: {exc}".strip().rstrip(":")))
+                        continue
+                    for item in inner:
+                        _take(item, result, sink, schema_ids, channel_ids, keep_times)
+                    continue
                 _take(record, result, sink, schema_ids, channel_ids, keep_times)
                 if isinstance(record, Footer):
                     result.complete = True
@@ -139,7 +152,8 @@ def recover(path: str | Path, output: str | Path | None = None, force: bool = Fa
         writer.start(profile=PROFILE, library="lidar-rig recover")
         result = scan(path, sink=writer)
         writer.add_metadata("recovery", {"source": str(path), "source_complete": json.dumps(result.complete),
-                                         "cut": result.cut_reason})
+                                         "cut": result.cut_reason,
+                                         "damaged": json.dumps([[d.start_ns, d.end_ns, d.reason] for d in result.damaged])})
         writer.finish()
     return result
 
@@ -161,7 +175,11 @@ def cli_recover(args: Any) -> int:
     out = Path(args.output) if args.output else default_output(path)
     result = recover(path, out, force=args.force)
     state = "was complete (closed properly)" if result.complete else f"was cut off ({result.cut_reason or 'no footer'})"
+    if result.damaged:
+        state += f", with {len(result.damaged)} damaged chunk(s) left out"
     print(f"{path}: {state}; wrote {out}")
+    for damage in result.damaged:
+        print(f"  {damage.line()}")
     print(f"kept {sum(t.count for t in result.topics.values())} messages over {_fmt_span(result.span_ns)}")
     for topic, t in sorted(result.topics.items()):
         print(f"  {topic:<28} {t.count:>8}")
@@ -244,7 +262,7 @@ def read_sync_records(path: str | Path) -> dict[str, Any]:
                 if device not in configs:
                     configs[device] = _loads(channel.metadata.get(META_CLOCK_CONFIG, "null"))
                 samples[device].append(json.loads(message.data))
-        except McapError as exc:
+        except _FILE_ERRORS as exc:
             raise RigError(f"{path}: corrupt MCAP while reading clock samples ({exc}); try `rig recover`") from None
     return {d: SyncRecord.from_dict({"config": configs[d], "samples": samples[d]}, where=f"{path}:{topics.clock(d)}")
             for d in configs}
@@ -258,8 +276,8 @@ def inspect(path: str | Path) -> dict[str, Any]:
     with _open(path) as stream:
         try:
             summary = make_reader(stream).get_summary()
-        except McapError as exc:
-            raise RigError(f"{path}: corrupt MCAP ({exc}); run `rig recover {path}`") from None
+        except _FILE_ERRORS as exc:
+            raise RigError(f"{path}: corrupt MCAP ({type(exc).__name__}: {exc}); run `rig recover {path}`") from None
     if summary is None:
         raise RigError(f"{path}: no summary (the writer was killed?); run `rig recover {path}`")
     result = scan(path, keep_times=True)
@@ -275,6 +293,8 @@ def inspect(path: str | Path) -> dict[str, Any]:
         "metadata": {m.name: {k: _loads(v) for k, v in m.metadata.items()} for m in result.metadata},
         "attachments": [(a.name, a.media_type, len(a.data)) for a in result.attachments],
         "chunks": summary.statistics.chunk_count if summary.statistics else 0,
+        "damaged": [{"start_ns": d.start_ns, "end_ns": d.end_ns, "reason": d.reason, "line": d.line()}
+                    for d in result.damaged],
     }
 
 
@@ -284,10 +304,12 @@ def cli_inspect(args: Any) -> int:
 
     report = inspect(args.file)
     if getattr(args, "json", False):
+        from rig import strict_json
+
         out = dict(report)
         out["topics"] = [vars(t) for t in report["topics"]]
-        print(json.dumps(out, default=str))
-        return 0
+        print(strict_json.dumps(out, default=str))
+        return 1 if report["damaged"] else 0
     console = Console()
     if not console.is_terminal:  # piped: never truncate topic names
         console = Console(width=200)
@@ -311,4 +333,6 @@ def cli_inspect(args: Any) -> int:
                                                                      for k, v in values.items()), soft_wrap=True)
     for name, media_type, size in report["attachments"]:
         console.print(f"attachment {name} ({media_type}, {size} bytes)")
-    return 0
+    for damage in report["damaged"]:
+        console.print(f"[red]damaged:[/red] {damage['line']}", soft_wrap=True, highlight=False)
+    return 1 if report["damaged"] else 0

@@ -25,6 +25,7 @@ from rig.format import PROFILE, topics
 from rig.format.topics import DEVICE_STAMPED, FOLLOWERS
 from rig.outputs import atomic_output, check_output
 from rig.record.recover import read_sync_records
+from rig.recording import Damage, iter_checked_messages
 
 
 @dataclass
@@ -81,7 +82,8 @@ def resync_file(path: str | Path, output: str | Path | None = None, force: bool 
         schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
         channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
                                                     c.metadata) for cid, c in summary.channels.items()}
-        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+        damage: list[Damage] = []
+        for _schema, channel, message, _ in iter_checked_messages(path, damage=damage):
             topic, log_time = channel.topic, message.log_time
             device = DEVICE_STAMPED.get(topic)
             if device in models and device in offsets:
@@ -100,6 +102,9 @@ def resync_file(path: str | Path, output: str | Path | None = None, force: bool 
                 result.moved[topic] = result.moved.get(topic, 0) + 1
             writer.add_message(channel_ids[message.channel_id], log_time, message.data, message.publish_time,
                                message.sequence)
+        if damage:  # never a re-timed copy that silently lacks data: nothing is written
+            raise RigError(f"{damage[0].line()}" + (f" (and {len(damage) - 1} more chunk(s))" if len(damage) > 1 else "")
+                           + f"; `rig recover {path}` makes a copy without them to resync")
         for meta in reader.iter_metadata():
             writer.add_metadata(meta.name, meta.metadata)
         for att in reader.iter_attachments():

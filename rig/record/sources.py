@@ -15,7 +15,6 @@ import asyncio
 import logging
 import math
 import threading
-import time
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any

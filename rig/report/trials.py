@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from rig import archive as archive_module
 from rig.errors import RigError
 from rig.report.series import TrialSeries, trial_series
 
@@ -148,8 +149,11 @@ def collect_trial(archive: Archive, session: Session, trial: Trial, config: Scor
     if "segmentation" in scores:
         entry.segmentation = validate_segmentation(scores["segmentation"], trial.id)
     path = archive.trial_path(trial)
-    if trial.status == "aborted":
-        entry.notes.append("aborted: left out of the plots")
+    if trial.status in ("aborted", "recording", "interrupted"):
+        entry.notes.append(f"{trial.status}: left out of the plots" + (f" ({trial.reason})" if trial.reason else ""))
+    elif not path.is_file() or archive_module.sha256_of(path) != trial.sha256:
+        # A file that is not the one catalogued is never analysed as if it were (rig sessions verify says more).
+        entry.notes.append("file missing or modified since it was catalogued (sha256 differs): left out of the plots")
     else:
         try:
             entry.software = recording.read_info(path).metadata.get("software", {}).get("lidar_rig")

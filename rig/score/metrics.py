@@ -35,6 +35,16 @@ class ScoreConfig:
     min_overlap_s: float = 20.0
     """Less common time than this cannot resolve the 0.1 Hz edge of the breathing band (2 periods)."""
 
+    def __post_init__(self) -> None:
+        import math
+
+        from rig.errors import RigError
+
+        if not (math.isfinite(self.window_s) and 10.0 <= self.window_s <= 600.0):
+            raise RigError(f"--window {self.window_s:g} s: must be 10–600 s (a window needs ≥ 1 breath at 6 bpm)")
+        if not (math.isfinite(self.hop_s) and 0.1 <= self.hop_s <= self.window_s):
+            raise RigError(f"--hop {self.hop_s:g} s: must be 0.1 s up to the window ({self.window_s:g} s)")
+
 
 
 def lidar_target_position(target: TargetResult, frame: DepthFrame) -> np.ndarray | None:

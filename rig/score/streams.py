@@ -12,8 +12,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
 
 from rig import recording
 from rig.errors import RigError
@@ -67,29 +65,29 @@ def read_uwb_stream(path: Path) -> UwbStream:
     frames: list[np.ndarray] = []
     device_us: list[int] = []
     geometry: tuple[float, float, float] | None = None
-    with open(path, "rb") as stream:
-        reader = make_reader(stream, decoder_factories=recording.decoders())
-        try:
-            for schema, channel, message, decoded in reader.iter_decoded_messages(topics=[topics.UWB_BASEBAND]):
-                if not frames:
-                    _check_encoding(path, schema, channel)
-                where = f"{path}: {topics.UWB_BASEBAND} frame {len(frames)}"
-                iq, offset, bin_length, carrier, dev = _decode_uwb_frame(decoded, where)
-                if geometry is None:
-                    geometry = (offset, bin_length, carrier)
-                elif not np.allclose(geometry, (offset, bin_length, carrier)) or iq.size != frames[0].size:
-                    raise RigError(f"{where}: frame area or carrier changed mid-recording "
-                                   f"({frames[0].size} bins from {geometry[0]:.3f} m before, {iq.size} from {offset:.3f} m now)")
-                times.append(message.log_time)
-                frames.append(iq)
-                device_us.append(dev)
-        except McapError as exc:
-            raise RigError(f"{path}: corrupt MCAP in {topics.UWB_BASEBAND} after frame {len(frames)} ({exc})") from exc
-        except Exception as exc:  # the decoder factories' own errors (unknown encoding, bad protobuf)
-            if isinstance(exc, RigError):
-                raise
-            raise RigError(f"{path}: {topics.UWB_BASEBAND} frame {len(frames)} cannot be decoded ({exc})") from exc
-    assert geometry is not None
+    try:
+        for schema, channel, message, decoded in recording.iter_checked_messages(path, [topics.UWB_BASEBAND],
+                                                                                 decode=True):
+            if not frames:
+                _check_encoding(path, schema, channel)
+            where = f"{path}: {topics.UWB_BASEBAND} frame {len(frames)}"
+            iq, offset, bin_length, carrier, dev = _decode_uwb_frame(decoded, where)
+            if geometry is None:
+                geometry = (offset, bin_length, carrier)
+            elif not np.allclose(geometry, (offset, bin_length, carrier)) or iq.size != frames[0].size:
+                raise RigError(f"{where}: frame area or carrier changed mid-recording "
+                               f"({frames[0].size} bins from {geometry[0]:.3f} m before, {iq.size} from {offset:.3f} m now)")
+            times.append(message.log_time)
+            frames.append(iq)
+            device_us.append(dev)
+    except recording.READ_ERRORS as exc:
+        raise RigError(f"{path}: corrupt MCAP in {topics.UWB_BASEBAND} after frame {len(frames)} ({exc})") from None
+    except Exception as exc:  # the decoder factories' own errors (unknown encoding, bad protobuf)
+        if isinstance(exc, RigError):
+            raise
+        raise RigError(f"{path}: {topics.UWB_BASEBAND} frame {len(frames)} cannot be decoded ({exc})") from exc
+    if geometry is None:
+        raise RigError(f"{path}: no readable UWB frames (every chunk holding {topics.UWB_BASEBAND} is damaged)")
     log_ns = np.asarray(times, np.int64)
     order = np.argsort(log_ns, kind="stable")
     offset, bin_length, carrier = geometry
@@ -102,10 +100,8 @@ def read_uwb_stream(path: Path) -> UwbStream:
 
 def depth_log_times_ns(path: Path) -> np.ndarray:
     """log_time of every depth frame (no image decoding), to check overlap before the costly pipeline."""
-    with open(path, "rb") as stream:
-        reader = make_reader(stream)
-        try:
-            return np.sort(np.fromiter((m.log_time for _s, _c, m in reader.iter_messages(topics=[topics.DEPTH])),
-                                       np.int64))
-        except McapError as exc:
-            raise RigError(f"{path}: corrupt MCAP in {topics.DEPTH} ({exc})") from exc
+    try:
+        return np.sort(np.fromiter((m.log_time for _s, _c, m, _d in recording.iter_checked_messages(path, [topics.DEPTH])),
+                                   np.int64))
+    except recording.READ_ERRORS as exc:
+        raise RigError(f"{path}: corrupt MCAP in {topics.DEPTH} ({exc})") from None
