@@ -81,8 +81,8 @@ class SimulatedWorld:
 
     @classmethod
     @contextlib.asynccontextmanager
-    async def running(cls, profile: RigProfile, conditions: TrialConditions,
-                      seed: int = 1) -> AsyncIterator["SimulatedWorld"]:
+    async def running(cls, profile: RigProfile, conditions: TrialConditions, seed: int = 1,
+                      render_process: bool = True) -> AsyncIterator["SimulatedWorld"]:
         """Start everything (L515 first: its start fixes scene time 0), yield, stop everything."""
         from drivers.l515.simulator import L515SimConfig, L515Simulator
         from drivers.robot_base.bumble_backend import VirtualAir
@@ -100,7 +100,7 @@ class SimulatedWorld:
         scene = Scene(SceneConfig(people=people, motion=motion, seed=seed, camera_height_m=geometry.lidar_height_m,
                                   radar_position=np.asarray(geometry.radar_position_m, float)))
         l515 = L515Simulator(scene, L515SimConfig(serial=profile.lidar.serial or "f0000001", color=conditions.color,
-                                                  clock=DeviceClock(**L515_CLOCK)),
+                                                  clock=DeviceClock(**L515_CLOCK), render_process=render_process),
                              context=rs.context()).start()
         with contextlib.ExitStack() as stack:
             stack.callback(l515.close)

@@ -80,6 +80,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--with-rig", action="store_true",
                         help="run the other simulators, their drivers and a recorder-like consumer beside the L515 "
                              "(first mode of --modes only)")
+    parser.add_argument("--render", choices=("process", "thread"), default="process",
+                        help="with --with-rig: render in the worker process (default) or in the feeder thread")
 
 
 def _parse_modes(text: str) -> list[tuple[int, int]]:
@@ -164,19 +166,21 @@ class _Consumer(threading.Thread):
                 self.radar_frames += 1
 
 
-async def _measure_with_rig(width: int, height: int, seconds: float, distance_m: float) -> L515RigBenchRow:
+async def _measure_with_rig(width: int, height: int, seconds: float, distance_m: float,
+                            render_process: bool) -> L515RigBenchRow:
     from drivers.l515.driver import L515, L515Config
     from drivers.robot_base.driver import RobotBase, RobotBaseConfig
     from drivers.x4m05.driver import X4M05, X4M05Config
     from rig.profile import builtin_profile
     from rig.sim_device_set import SimulatedWorld, default_conditions
 
-    async with SimulatedWorld.running(builtin_profile("sim"), default_conditions(distance_m)) as world:
+    async with SimulatedWorld.running(builtin_profile("sim"), default_conditions(distance_m),
+                                      render_process=render_process) as world:
         sim = world.l515
         cam = L515(L515Config(serial=sim.serial, width=width, height=height), context=sim.context)
         radar = X4M05(X4M05Config(port=world.x4m05.port)).open()
         consumer = _Consumer(cam, radar)
-        render_pid = getattr(sim, "render_pid", None) or os.getpid()
+        render_pid = sim.render_pid or os.getpid()
         try:
             async with RobotBase(RobotBaseConfig(), backend=world.air.bleak_backend()) as base:
                 radar.start_streaming()
@@ -213,7 +217,8 @@ async def _measure_with_rig(width: int, height: int, seconds: float, distance_m:
 
 def bench_l515_with_rig(args: argparse.Namespace) -> int:
     (w, h), *_ = _parse_modes(args.modes)
-    row = asyncio.run(_measure_with_rig(w, h, args.seconds if args.seconds is not None else 60.0, args.distance))
+    row = asyncio.run(_measure_with_rig(w, h, args.seconds if args.seconds is not None else 60.0, args.distance,
+                                        render_process=args.render == "process"))
     if args.json:
         print(json.dumps({"bench": "l515", "with_rig": True, "target_rate_hz": 29.0, "rows": [asdict(row)]}))
         return 0

@@ -34,8 +34,10 @@ import numpy as np
 import pyrealsense2 as rs
 
 from drivers.l515.driver import DEPTH_UNIT_M, SUPPORTED_FPS, SUPPORTED_RESOLUTIONS, VISUAL_PRESETS
+from drivers.l515.render_worker import Capture, InProcessRenderer, RenderJob, RenderWorker, WorkerDied
 from drivers.sim import sensors
 from drivers.sim.clock import DeviceClock, TransportDelay
+from drivers.sim.motion import DeviceMotion
 from drivers.sim.sensors import SensorModel
 
 log = logging.getLogger(__name__)
@@ -52,7 +54,9 @@ and people in green, so that alignment to depth can be checked pixel by pixel.""
 class Renderer(Protocol):
     """What the simulator needs from the scene (``drivers.sim.scene.Scene`` is one)."""
 
-    def render(self, sensor: SensorModel, t: float, ideal: bool = False) -> Any: ...
+    motion: DeviceMotion
+
+    def render(self, sensor: SensorModel, t: float, ideal: bool = False, pose: np.ndarray | None = None) -> Any: ...
 
 
 @dataclass
@@ -70,6 +74,11 @@ class L515SimConfig:
     record_limit: int = 100_000
     color: bool = False
     """Also offer the RGB camera (rgb8, co-located with the depth camera: zero extrinsics)."""
+    render_process: bool = True
+    """Render in a worker process with its own copy of the scene (built from ``scene.config``), so
+    rendering holds neither this process's GIL nor its core. False renders in the feeder thread from
+    the scene object itself: for tests that mutate the scene in place. Renderers that are not a
+    ``Scene`` always render in the feeder thread (there is no config to rebuild them from)."""
 
 
 @dataclass
@@ -87,6 +96,17 @@ class SimFrameRecord:
     late: bool
     world_from_device: np.ndarray
     truth: list[dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A capture submitted for rendering, with what only the parent knows about it."""
+
+    profile: rs.video_stream_profile
+    color_profile: rs.video_stream_profile | None
+    number: int
+    t_capture: float
+    world_from_device: np.ndarray
 
 
 @dataclass
@@ -148,6 +168,7 @@ class L515Simulator:
         self._device, self._sensor = self._build_device()
         self._device.add_to(self.context)
         self._thread: threading.Thread | None = None
+        self._renderer: InProcessRenderer | RenderWorker | None = None
         self._quit = threading.Event()
         self._lock = threading.Lock()
         self._unplugged = False
@@ -231,9 +252,24 @@ class L515Simulator:
             self._stall_until_true_s = self.true_time() + float(seconds)
 
     # -- feeding ---------------------------------------------------------------------------------
+    @property
+    def render_pid(self) -> int | None:
+        """The render worker's process id while it runs (None: rendering in the feeder thread)."""
+        return self._renderer.pid if self._renderer is not None else None
+
+    def _make_renderer(self) -> InProcessRenderer | RenderWorker:
+        from drivers.sim.scene import Scene
+
+        if self.config.render_process and isinstance(self.scene, Scene):
+            return RenderWorker(self.scene.config)
+        return InProcessRenderer(self.scene)
+
     def start(self) -> "L515Simulator":
-        """Start the scene clock (t = 0 now) and the feeder thread."""
+        """Start the renderer, then the scene clock (t = 0 now: once the worker is ready, so that
+        its start-up is not mistaken for slow frames) and the feeder thread."""
         if self._thread is None:
+            if self._renderer is None:
+                self._renderer = self._make_renderer()
             self._host_t0_ns = time.monotonic_ns()
             self._quit.clear()
             self._thread = threading.Thread(target=self._feed_loop, name="l515-sim", daemon=True)
@@ -241,10 +277,14 @@ class L515Simulator:
         return self
 
     def close(self) -> None:
+        """Stop the feeder, then the render worker (which also unlinks its shared memory)."""
         self._quit.set()
         if self._thread is not None:
-            self._thread.join(timeout=5.0)
+            self._thread.join(timeout=10.0)
         self._thread = None
+        if self._renderer is not None:
+            self._renderer.close()
+        self._renderer = None
 
     def __enter__(self) -> "L515Simulator":
         return self.start()
@@ -258,40 +298,57 @@ class L515Simulator:
 
     def _feed_loop(self) -> None:
         """Follow the capture schedule of whichever depth mode the host started, until closed."""
-        while not self._quit.is_set():
-            profile = self._active_profile()
-            if profile is None or self._unplugged:
-                self._quit.wait(0.01)
-                continue
-            self._stream(profile)
+        try:
+            while not self._quit.is_set():
+                profile = self._active_profile()
+                if profile is None or self._unplugged:
+                    self._quit.wait(0.01)
+                    continue
+                self._stream(profile)
+        except WorkerDied as exc:  # no more frames: the driver sees what it would see of a dead camera
+            log.error("L515 simulator #%s: %s", self.config.serial, exc)
 
     def _stream(self, profile: rs.video_stream_profile) -> None:
-        """One streaming session: frame numbers start at 0 when the host starts the stream."""
+        """One streaming session: frame numbers start at 0 when the host starts the stream.
+
+        Each capture is submitted for rendering when its time comes (never earlier: the pose is
+        read then) and delivered when rendered; with a render worker, the next capture renders
+        while this thread injects the previous one.
+        """
+        assert self._renderer is not None
+        renderer = self._renderer
         period = 1.0 / SUPPORTED_FPS
         t_start = self.true_time()
         number = 0
-        while not self._quit.is_set():
-            active = self._active_profile()
-            if active is None or active.unique_id() != profile.unique_id():
-                return
-            t_capture = t_start + number * period
-            if not self._wait_until(t_capture):
-                return
-            if self._unplugged:
-                return
-            if self._should_skip(t_capture):
-                number += 1
-                continue
-            number = self._deliver(profile, number, t_capture, period, t_start)
-
-    def _wait_until(self, true_t: float) -> bool:
-        """Sleep until the scene clock reaches ``true_t``; False if the simulator is closing."""
-        while True:
-            remaining = true_t - self.true_time()
-            if remaining <= 0:
-                return True
-            if self._quit.wait(min(remaining, 0.05)):
-                return False
+        pending: deque[_Pending] = deque()
+        try:
+            while not self._quit.is_set():
+                active = self._active_profile()
+                if active is None or active.unique_id() != profile.unique_id() or self._unplugged:
+                    return
+                t_capture = t_start + number * period
+                now = self.true_time()
+                if len(pending) < renderer.capacity and now >= t_capture:
+                    if not self._should_skip(t_capture):
+                        pending.append(self._submit(profile, number, t_capture))
+                    number += 1
+                    continue
+                wait = 0.05 if len(pending) >= renderer.capacity else min(t_capture - now, 0.05)
+                if not pending:
+                    self._quit.wait(wait)
+                    continue
+                capture = renderer.result(wait)
+                if capture is not None:
+                    try:
+                        number = self._deliver(pending.popleft(), capture, number, period, t_start)
+                    finally:
+                        capture.release()
+        finally:
+            while pending:  # collect what is still rendering, so the next session starts with free slots
+                pending.popleft()
+                capture = renderer.result(10.0)
+                if capture is not None:
+                    capture.release()
 
     def _should_skip(self, t_capture: float) -> bool:
         """Injected drops and stalls lose the capture at ``t_capture``."""
@@ -305,30 +362,32 @@ class L515Simulator:
                 return True
         return False
 
-    def _deliver(self, profile: rs.video_stream_profile, number: int, t_capture: float,
-                 period: float, t_start: float) -> int:
-        """Render, stamp and inject one frame; returns the next frame number to capture."""
-        model = self._models[profile.unique_id()]
-        t0 = time.perf_counter()
-        rendered = self.scene.render(model, t_capture, ideal=self.config.ideal)
-        raw = model.to_raw(np.asarray(rendered.depth_m, np.float32))
-        color = self._render_color(t_capture)
-        render_s = time.perf_counter() - t0
+    def _submit(self, profile: rs.video_stream_profile, number: int, t_capture: float) -> "_Pending":
+        """Read the device pose at the capture time and hand the capture to the renderer."""
+        assert self._renderer is not None
+        color = self._active_color_profile()
+        pose = np.asarray(self.scene.motion.pose(t_capture), float)
+        job = RenderJob(t_capture, pose, self._models[profile.unique_id()], self.config.ideal,
+                        self._models[color.unique_id()] if color is not None else None)
+        self._renderer.submit(job)
+        return _Pending(profile, color, number, t_capture, pose)
+
+    def _deliver(self, job: "_Pending", capture: Capture, next_number: int, period: float, t_start: float) -> int:
+        """Stamp and inject one rendered capture; returns the next frame number to capture."""
         time.sleep(self.config.delay.sample())  # USB transfer before the host sees it
-        device_t = float(self.config.clock.device_time(t_capture))
-        late = self.true_time() > t_capture + period
+        device_t = float(self.config.clock.device_time(job.t_capture))
+        late = self.true_time() > job.t_capture + period
         if self._unplugged:  # pulled while this frame was on its way: it never arrives
-            return number + 1
+            return next_number
         # Both images of a capture go in back to back, as the camera sends them, so that
         # librealsense's syncer pairs them instead of giving up on a colour frame still rendering.
-        self._inject(profile, raw, number, device_t)
-        if color is not None:
-            self._inject_color(color, number, device_t)
+        self._inject(job.profile, capture.raw, job.number, device_t)
+        if job.color_profile is not None and capture.rgb is not None:
+            self._inject_color(job.color_profile, capture.rgb, job.number, device_t)
         self.stats.delivered += 1
         self.stats.late += int(late)
-        self.records.append(SimFrameRecord(number, t_capture, device_t, time.monotonic_ns(), render_s, late,
-                                           np.asarray(rendered.world_from_device), rendered.truth))
-        next_number = number + 1
+        self.records.append(SimFrameRecord(job.number, job.t_capture, device_t, time.monotonic_ns(),
+                                           capture.render_s, late, job.world_from_device, capture.truth))
         behind = self.true_time() - (t_start + next_number * period)
         if behind > self.config.max_lag_s:  # the link drops what it cannot carry
             caught_up = int(np.floor((self.true_time() - t_start) / period))
@@ -336,21 +395,16 @@ class L515Simulator:
             next_number = caught_up
         return next_number
 
-    def _render_color(self, t_capture: float) -> tuple[rs.video_stream_profile, np.ndarray] | None:
-        """The colour image of the capture at ``t_capture``, if the host streams colour."""
+    def _active_color_profile(self) -> rs.video_stream_profile | None:
+        """The colour mode the host streams, if any."""
         if self._color_sensor is None:
             return None
         active = self._color_sensor.get_active_streams()
-        if not active:
-            return None
-        profile = active[0].as_video_stream_profile()
-        rendered = self.scene.render(self._models[profile.unique_id()], t_capture, ideal=True)
-        return profile, np.ascontiguousarray(color_image(np.asarray(rendered.depth_m), np.asarray(rendered.instances)))
+        return active[0].as_video_stream_profile() if active else None
 
-    def _inject_color(self, color: tuple[rs.video_stream_profile, np.ndarray], number: int, device_t: float) -> None:
+    def _inject_color(self, profile: rs.video_stream_profile, rgb: np.ndarray, number: int, device_t: float) -> None:
         """The colour frame of the same capture (same number and stamp, so the syncer pairs them)."""
         assert self._color_sensor is not None
-        profile, rgb = color
         frame = rs.software_video_frame()
         frame.pixels = rgb
         frame.bpp = 3

@@ -109,9 +109,14 @@ class Scene:
         uu, vv = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
         return (vv * sensor.width + uu).ravel()
 
-    def render(self, sensor: SensorModel, t: float, ideal: bool = False) -> RenderedFrame:
-        """What ``sensor`` sees at true time ``t`` (ideal = no noise, dropouts or flying pixels)."""
-        pose = self.motion.pose(t)
+    def render(self, sensor: SensorModel, t: float, ideal: bool = False,
+               pose: np.ndarray | None = None) -> RenderedFrame:
+        """What ``sensor`` sees at true time ``t`` (ideal = no noise, dropouts or flying pixels).
+
+        ``pose`` (world from device) overrides the motion's pose at ``t``: a render process
+        gets the pose from the parent, whose motion the robot-base simulator drives live.
+        """
+        pose = self.motion.pose(t) if pose is None else np.asarray(pose, float)
         dirs = self._camera_rays(sensor) @ pose[:3, :3].T
         origin = pose[:3, 3]
         hit_static = self._cast(self._static, origin, dirs)
