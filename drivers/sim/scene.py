@@ -76,14 +76,26 @@ class Scene:
         self._ray_cache: dict[tuple, np.ndarray] = {}
 
     # -- geometry ---------------------------------------------------------------------------
-    def _camera_rays(self, sensor: SensorModel) -> np.ndarray:
-        """Per-pixel ray directions in the camera frame, z = 1 (so hit distance = depth)."""
+    def _camera_rays(self, sensor: SensorModel) -> tuple[np.ndarray, np.ndarray]:
+        """Per-pixel ray directions in the camera frame, z = 1 (so hit distance = depth), and their
+        lengths (which a rotation keeps: the incidence angle needs no per-frame norm)."""
         key = (sensor.width, sensor.height, sensor.fx, sensor.fy, sensor.cx, sensor.cy)
         if key not in self._ray_cache:
             u, v = np.meshgrid(np.arange(sensor.width), np.arange(sensor.height))
             d = np.stack([(u - sensor.cx) / sensor.fx, (v - sensor.cy) / sensor.fy, np.ones_like(u, float)], -1)
-            self._ray_cache[key] = d.reshape(-1, 3)
+            d = d.reshape(-1, 3)
+            self._ray_cache[key] = (d, np.linalg.norm(d, axis=1))
         return self._ray_cache[key]
+
+    @staticmethod
+    def _rotate(dirs: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        """``dirs @ rotation.T`` without BLAS: a (N, 3) × (3, 3) product is memory-bound, and BLAS
+        threads spinning for it cost more CPU than the ray casting on a busy machine; this also
+        gives the same bits whatever the BLAS and its thread count (the render worker must match)."""
+        out = dirs[:, 0:1] * rotation[:, 0]
+        out += dirs[:, 1:2] * rotation[:, 1]
+        out += dirs[:, 2:3] * rotation[:, 2]
+        return out
 
     def _cast(self, scene: o3d.t.geometry.RaycastingScene, origin: np.ndarray, dirs: np.ndarray) -> dict:
         rays = np.empty((len(dirs), 6), np.float32)
@@ -117,7 +129,8 @@ class Scene:
         gets the pose from the parent, whose motion the robot-base simulator drives live.
         """
         pose = self.motion.pose(t) if pose is None else np.asarray(pose, float)
-        dirs = self._camera_rays(sensor) @ pose[:3, :3].T
+        cam_dirs, lengths = self._camera_rays(sensor)
+        dirs = self._rotate(cam_dirs, pose[:3, :3])
         origin = pose[:3, 3]
         hit_static = self._cast(self._static, origin, dirs)
         depth = hit_static["t_hit"].numpy()
@@ -143,8 +156,7 @@ class Scene:
         shape = (sensor.height, sensor.width)
         depth, labels = depth.reshape(shape), labels.reshape(shape)
         if not ideal:
-            unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-            cos_inc = np.abs(np.einsum("ij,ij->i", unit, normals)).reshape(shape)
+            cos_inc = (np.abs(np.einsum("ij,ij->i", dirs, normals)) / lengths).reshape(shape)
             cos_inc = np.where(np.isfinite(cos_inc), cos_inc, 1.0)
             depth = sensor.corrupt(depth, cos_inc, self._frame_rng(sensor, t))
         return RenderedFrame(t=t, depth_m=depth, instances=labels, world_from_device=pose, truth=self.truth(t, labels))
