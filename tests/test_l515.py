@@ -379,3 +379,109 @@ def test_driver_alignment_matches_librealsense_projection_with_rotated_extrinsic
         else:
             assert out[v, u] == 0
     assert checked > 150
+
+
+# -- the render worker -----------------------------------------------------------------------------
+def _segment_exists(name: str) -> bool:
+    from multiprocessing.shared_memory import SharedMemory
+
+    try:
+        segment = SharedMemory(name=name)
+    except FileNotFoundError:
+        return False
+    segment.close()
+    return True
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"  # exited, not yet reaped
+
+
+def _until(predicate, deadline_s: float = 60.0) -> bool:
+    """Poll for an event (a process gone, a segment unlinked) up to a generous deadline."""
+    end = time.monotonic() + deadline_s
+    while not predicate():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def test_worker_renders_bit_for_bit_what_the_scene_renders_in_process() -> None:
+    """Same (t, pose) in the feeder thread and in the worker: identical depth, colour and truth. The pose is
+    one the worker's own copy of the scene could not know (the base shifted 7 cm), as a driven base's is."""
+    from drivers.l515.render_worker import RenderJob, RenderWorker, render_capture
+    from drivers.l515.simulator import color_model
+    from drivers.sim.scene import scene_for_trial
+
+    scene = scene_for_trial(distance_m=1.8, speed_m_s=0.2, people=2, seed=5)
+    worker = RenderWorker(scene.config)
+    try:
+        for t in (0.0, 1.2345, 7.5):
+            pose = scene.motion.pose(t)
+            pose[2, 3] -= 0.07
+            job = RenderJob(t, pose, sensors.L515.at_resolution(640, 480), False, color_model(640, 480))
+            here = render_capture(scene, job)
+            worker.submit(job)
+            there = worker.result(60.0)
+            assert there is not None
+            assert np.count_nonzero(here.raw) > 0.5 * here.raw.size
+            np.testing.assert_array_equal(there.raw, here.raw)
+            assert there.rgb is not None and here.rgb is not None
+            np.testing.assert_array_equal(there.rgb, here.rgb)
+            assert there.truth == here.truth
+            there.release()
+    finally:
+        worker.close()
+
+
+def test_simulator_renders_in_a_worker_that_close_stops_and_cleans_up(wall: Scene) -> None:
+    sim = make_sim(wall)
+    _cam, frames = stream(sim, 2)  # the ``with sim`` inside closes it
+    assert len(frames) == 2
+    assert sim.records[-1].truth == [] and sim.render_pid is None
+    with sim:
+        pid, names = sim.render_pid, list(sim._renderer.segment_names)  # type: ignore[union-attr]
+        assert pid is not None and pid != os.getpid()
+        assert all(_segment_exists(n) for n in names)
+    assert _gone(pid)
+    assert not any(_segment_exists(n) for n in names)
+
+
+def test_in_process_fallback_renders_in_the_feeder_thread(wall: Scene) -> None:
+    sim = make_sim(wall, render_process=False)
+    cam, frames = stream(sim, 2)
+    assert len(frames) == 2 and sim.render_pid is None
+    assert np.all(np.abs(frames[-1].depth[100:140, 140:180].astype(int) - round(WALL_M / 0.00025)) <= 1)
+
+
+def test_worker_exits_and_its_memory_is_unlinked_when_the_parent_is_killed(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    script = (
+        "import os, sys, time\n"
+        "from drivers.l515.render_worker import RenderWorker\n"
+        "from drivers.sim.scene import Scene, SceneConfig\n"
+        "w = RenderWorker(Scene(SceneConfig(people=[])).config)\n"
+        "print(w.pid, *w.segment_names, flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                              cwd=Path(__file__).resolve().parents[1])
+    try:
+        pid_text, *names = parent.stdout.readline().split()  # type: ignore[union-attr]
+        pid = int(pid_text)
+        assert not _gone(pid) and all(_segment_exists(n) for n in names)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=60)
+        assert _until(lambda: _gone(pid)), "render worker outlived its parent"
+        assert _until(lambda: not any(_segment_exists(n) for n in names)), "shared memory left behind"
+    finally:
+        parent.kill()
+        parent.wait(timeout=60)
