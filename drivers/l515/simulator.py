@@ -13,6 +13,13 @@ such frames are counted as late, and when the feeder falls further behind it
 skips frame numbers, as an overloaded USB link drops frames. Every delivered
 frame is recorded with its true time, device time and scene truth.
 
+Rendering runs in a worker process by default (``drivers.l515.render_worker``):
+in the process of the other simulators it would hold the GIL and a core. The
+feeder thread reads the device pose at each capture time (the robot-base
+simulator drives it live) and sends it with the capture; all stamping, fault
+injection and accounting stay here. ``render_process=False`` renders in the
+feeder thread from the scene object itself.
+
 Optionally an RGB camera is added (rgb8, co-located with the depth camera); its
 image encodes depth and people so that alignment can be checked per pixel.
 Limits of 2.54.2's software device: it cannot be removed from its context (an
