@@ -386,6 +386,11 @@ class L515Simulator:
         late = self.true_time() > job.t_capture + period
         if self._unplugged:  # pulled while this frame was on its way: it never arrives
             return next_number
+        with self._lock:
+            stalled = self.true_time() < self._stall_until_true_s
+            self.stats.stalled += int(stalled)
+        if stalled:  # captured before the stall, still on its way when it began: a stalled device sends nothing
+            return next_number
         # Both images of a capture go in back to back, as the camera sends them, so that
         # librealsense's syncer pairs them instead of giving up on a colour frame still rendering.
         self._inject(job.profile, capture.raw, job.number, device_t)
