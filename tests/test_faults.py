@@ -327,3 +327,31 @@ def test_a_report_over_a_tampered_trial_leaves_it_out_and_says_why(tmp_path: Pat
     path.write_bytes(bytes(data))
     page = build_report(session.id, root=root)
     assert "sha256 differs" in page.read_text()
+
+
+def test_two_ctrl_c_in_a_row_still_close_the_recording_with_the_base_stopped(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    out = tmp_path / "r.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "record", "--sim", "-o", str(out)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        while "all devices streaming" not in line:  # an event, not a time: the recording has started
+            line = proc.stderr.readline()
+            assert line or proc.poll() is None, "rig record ended before streaming"
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and "interrupted" in stdout
+    info = read_info(out)  # a properly closed file: summary and footer
+    assert info.metadata["recorder"]["stop_reason"] == "Ctrl-C"
+    from rig.recording import iter_checked_messages
+
+    commands = [json.loads(m.data) for _s, _c, m, _d in iter_checked_messages(out, ["/robot/command"])]
+    assert commands[-1]["command"] == "stop" and commands[-1]["ok"]

@@ -71,8 +71,10 @@ def test_velocity_setpoint_moves_the_base_and_odometry_at_the_commanded_speed() 
             await asyncio.sleep(0.3)
             t2 = sim.now() - 0.05
             (z1, _), (z2, _) = motion.position(t1), motion.position(t2)
-            assert (z2 - z1) / (t2 - t1) == pytest.approx(0.2, rel=0.02)
-            assert base.latest.telemetry.velocity_m_s == pytest.approx(0.2 * (1 + SCALE_ERROR), abs=3e-3)
+            # PROTOCOL.md v2: set-points and telemetry are odometry quantities; the wheels' scale error
+            # makes the true speed the set-point / (1 + scale error), and telemetry reads the set-point.
+            assert (z2 - z1) / (t2 - t1) == pytest.approx(0.2 / (1 + SCALE_ERROR), rel=0.02)
+            assert base.latest.telemetry.velocity_m_s == pytest.approx(0.2, abs=3e-3)
             true_now = sim.firmware.physics.position_m
             assert base.latest.position_from_start_m == pytest.approx(true_now * (1 + SCALE_ERROR), abs=0.015)
             assert base.latest.host_receive_ns <= time.monotonic_ns()

@@ -7,6 +7,8 @@ met by the emulator with a wide margin, and waits are bounded by events.
 
 from __future__ import annotations
 
+import re
+
 import json
 import os
 
@@ -28,7 +30,7 @@ CLAUSES = [
 
 DEFECT_BREAKS = {
     "frame_crc": ("§2 device framing", "crc_errors"),
-    "fps_off": ("§4.3 stream rate", "+30000 ppm"),
+    "fps_off": ("§4.3 stream rate", re.compile(r"\(\+(299[5-9]\d|300[0-4]\d) ppm, limit ±1000\)")),  # +3 %, ±50 ppm
     "unknown_silent": ("§4.8 unknown codes", "code 0x00 [00]: no reply within 1 s, expected ERROR NOT_RECOGNIZED"),
     "clock_backwards": ("§4.6 clock monotonic", "before the previous reply's t2"),
     "slow_area": ("§1 replies", "late, worst SET AREA"),
@@ -65,7 +67,10 @@ def test_an_injected_defect_fails_exactly_the_clause_that_names_it(defect: str) 
         report = check_port(port, stream_s=STREAM_S)
     failed = report.failures()
     assert [r.clause for r in failed] == [clause], [(r.clause, r.detail) for r in failed]
-    assert words in failed[0].detail
+    if isinstance(words, re.Pattern):
+        assert words.search(failed[0].detail), failed[0].detail
+    else:
+        assert words in failed[0].detail
     assert report.exit_code() == 1
 
 

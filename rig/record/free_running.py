@@ -11,6 +11,7 @@ Ctrl-C during that shutdown is remembered, not obeyed.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -105,6 +106,8 @@ def record_free_running(device_set: DeviceSet, run: FreeRunning,
             summary = session.close()
         if pending and interrupted is None:
             interrupted = f"{pending[0]} during shutdown"
+    if not summary.path.exists() and interrupted is None:
+        raise RigError(f"{summary.path}: stopped before recording started; nothing was written")
     if summary.error:
         raise RigError(summary.error)
     if interrupted is None and session.stop_reason not in ("duration reached", ""):
@@ -145,6 +148,9 @@ def cli_record(args: argparse.Namespace) -> int:
     summary, interrupted = record_free_running(device_set, run, on_started=lambda _s: console.print(
         f"recording to {output} {until}: all devices streaming ({device_set.source}, profile "
         f"{device_set.profile.name})", soft_wrap=True))
+    if not summary.path.exists():
+        print(f"rig: {interrupted} before recording started; nothing was written", file=sys.stderr)
+        return 130
     total = sum(summary.messages.values())
     dropped = sum(summary.dropped.values())
     print(f"wrote {summary.path}: {total} messages over {summary.seconds:.1f} s, {dropped} dropped, "

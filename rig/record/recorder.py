@@ -172,6 +172,10 @@ def check_destination(path: Path, expected_bytes: float, reserve_bytes: int) -> 
                        f"({expected_bytes / 1e6:.0f} MB of data + {reserve_bytes / 1e6:.0f} MB reserve)")
 
 
+class LowSpace(OSError):
+    """Free space fell to the reserve: the trial stops, but the reserve still lets the file be closed properly."""
+
+
 class Recorder:
     """One trial, one MCAP: ``start()``, readers ``put`` into their :meth:`stream`, ``close()``.
 
@@ -189,6 +193,7 @@ class Recorder:
         self.epoch_offset_ns = time.time_ns() - time.monotonic_ns()
         self.counters: dict[str, TopicCounters] = {}
         self.error: str | None = None
+        self._can_finish = False
         self.accepting = False
         self._streams: dict[str, Stream] = {}
         self._stats_sources: dict[str, Callable[[], dict[str, Any]]] = {}
@@ -347,7 +352,7 @@ class Recorder:
     def _check_space(self) -> None:
         free = shutil.disk_usage(self.path.parent).free
         if free < self.config.reserve_bytes:
-            raise OSError(errno.ENOSPC, f"only {free / 1e6:.0f} MB left (reserve {self.config.reserve_bytes / 1e6:.0f} MB)")
+            raise LowSpace(errno.ENOSPC, f"only {free / 1e6:.0f} MB left (reserve {self.config.reserve_bytes / 1e6:.0f} MB)")
 
     def stats(self) -> dict[str, Any]:
         """The counters as /rig/stats publishes them."""
@@ -361,7 +366,7 @@ class Recorder:
             except Exception as exc:  # noqa: BLE001 - stats must not kill the writer
                 devices[name] = {"error": str(exc)}
         return {
-            "elapsed_s": round((time.monotonic_ns() - self._start_mono_ns) / 1e9, 3),
+            "elapsed_s": round((time.monotonic_ns() - self._start_mono_ns) / 1e9, 3) if self._start_mono_ns else 0.0,
             "messages": dict(sorted(written.items())),
             "dropped": {t: c.dropped for t, c in items},
             "late": {t: c.late for t, c in items},
@@ -390,7 +395,8 @@ class Recorder:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
         self.error = f"{self.path}: recording stopped: {reason}"
         self.accepting = False
-        log.error("%s", self.error)
+        self._can_finish = isinstance(exc, LowSpace)  # the reserve is still there: the file can be closed properly
+        log.info("%s", self.error)  # the session reports it (once), the CLI prints it
         if self.on_failure is not None:
             try:
                 self.on_failure(self.error)
@@ -409,7 +415,7 @@ class Recorder:
             self._thread.join(timeout=30.0)
         self.accepting = False
         summary_before = self._summary()
-        if self._writer is not None and self.error is None:
+        if self._writer is not None and (self.error is None or self._can_finish):
             try:
                 with self._write_lock:
                     self._writer.add_metadata("recorder", {**summary_before.to_dict(), **(final or {})})
