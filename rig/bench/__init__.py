@@ -7,9 +7,7 @@ JSON object on stdout.
 
 from __future__ import annotations
 
-import argparse
-import importlib
-from collections.abc import Callable
+from rig.lazy_commands import lazy_table
 
 # name: (help, module, name of its add-arguments function, name of its runner)
 _TABLE: dict[str, tuple[str, str, str, str]] = {
@@ -33,21 +31,4 @@ _TABLE: dict[str, tuple[str, str, str, str]] = {
 }
 
 
-def _lazy(module: str, attr: str) -> Callable[[argparse.Namespace], int]:
-    def run(args: argparse.Namespace) -> int:
-        return getattr(importlib.import_module(module), attr)(args)
-
-    return run
-
-
-def _arguments(module: str, attr: str) -> Callable[[argparse.ArgumentParser], None]:
-    def add(parser: argparse.ArgumentParser) -> None:
-        getattr(importlib.import_module(module), attr)(parser)
-
-    return add
-
-
-BENCHMARKS = {
-    name: (help_text, module, _arguments(module, add), _lazy(module, runner))
-    for name, (help_text, module, add, runner) in _TABLE.items()
-}
+BENCHMARKS = lazy_table(_TABLE)
