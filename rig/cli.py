@@ -317,7 +317,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="also print the session result as one JSON object")
 
     def run(args: argparse.Namespace) -> int:
-        from rig.run import cli_run
+        from rig.run_cli import cli_run
 
         return cli_run(args)
 

@@ -25,9 +25,7 @@ trial gets the three simulators on one scene built from the trial's conditions.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import dataclasses
 import json
 import logging
 import time
@@ -47,7 +45,6 @@ from protocols.api import (
     make_conditions,
     make_plan,
     params_json,
-    parse_overrides,
 )
 from rig.archive import Archive, validate_pseudonym
 from rig.console import OperatorConsole
@@ -500,25 +497,4 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
     return result
 
 
-# -- CLI ----------------------------------------------------------------------------------------
-def session_json(result: SessionResult) -> dict[str, Any]:
-    return {"session_id": result.session_id, "protocol": result.protocol, "participants": list(result.participants),
-            "dry_run": result.dry_run, "planned_s": result.plan.total_s, "interrupted": result.interrupted,
-            "checks": [dataclasses.asdict(c) for c in result.plan.checks],
-            "trials": [{"name": t.name, "status": t.status, "path": str(t.path) if t.path else None,
-                        "scores": t.scores, "error": t.error, "lidar_hz": t.lidar_hz, "uwb_hz": t.uwb_hz,
-                        "conditions": t.conditions} for t in result.trials]}
-
-
-def cli_run(args: argparse.Namespace) -> int:
-    """``rig run``: exit 0 when every trial completed (or was already), 1 when one was aborted or failed to score."""
-    result = run_protocol(args.protocol, args.participant, sim=args.sim, overrides=parse_overrides(args.overrides),
-                          root=args.root, assume_yes=args.yes, dry_run=args.dry_run, resume=args.resume, rig=args.rig)
-    if args.json:
-        print(json.dumps(session_json(result)))
-    bad = [t for t in result.trials if t.status == "aborted" or (t.status == "complete" and t.error)]
-    return 1 if bad else 0
-
-
-__all__ = ["run_protocol", "cli_run", "SessionResult", "TrialResult", "RunHooks", "LiveRig",
-           "LiveTrial", "choose_device_set", "session_json"]
+__all__ = ["run_protocol", "SessionResult", "TrialResult", "RunHooks", "LiveRig", "LiveTrial", "choose_device_set"]
