@@ -21,12 +21,13 @@ from protocols.api import BackAndForthProfile, Limits, Person, PlannedTrial, Tri
 from rig.archive import validate_pseudonym
 from rig.device_set import DeviceSet
 from rig.errors import RigError
-from rig.interrupts import deferred_interrupts, reason_of, sigterm_as_abort
+from rig.interrupts import deferred_interrupts
 from rig.record.motion import ProfileTask
 from rig.record.recorder import RecordSummary
 from rig.record.session import RecordingSession, SessionConfig
 
 POLL_S = 0.25
+SIGNAL_REASONS = {"SIGINT": "Ctrl-C", "SIGTERM": "SIGTERM"}
 
 
 @dataclass(frozen=True)
@@ -82,30 +83,29 @@ def record_free_running(device_set: DeviceSet, run: FreeRunning,
         output=run.output, conditions=run.conditions(), trial_metadata={"protocol": "free-running"},
         planned_s=run.duration_s, seed=run.seed, travel_limits_m=envelope))
     mover: ProfileTask | None = None
-    interrupted: str | None = None
-    try:
-        with sigterm_as_abort():
-            try:
-                session.start()
-                motion = run.motion()
-                if motion is not None:
-                    assert session.robot is not None
-                    mover = ProfileTask(session.robot, motion).start()
-                if on_started is not None:
-                    on_started(session)
-                _wait(session, run.duration_s, mover)
-            except KeyboardInterrupt as exc:
-                interrupted = reason_of(exc)
-                session.request_stop(interrupted or "Ctrl-C")
-    finally:
-        with deferred_interrupts() as pending:
+
+    def on_signal(name: str) -> None:
+        session.request_stop(SIGNAL_REASONS.get(name, name))
+
+    # Ctrl-C and SIGTERM only ask the session to stop: they can never land between two steps of
+    # the shutdown (base first, then the file), however fast they come (a second Ctrl-C included).
+    with deferred_interrupts(on_signal=on_signal) as pending:
+        try:
+            session.start()
+            motion = run.motion()
+            if motion is not None:
+                assert session.robot is not None
+                mover = ProfileTask(session.robot, motion).start()
+            if on_started is not None:
+                on_started(session)
+            _wait(session, run.duration_s, mover)
+        finally:
             if mover is not None:
                 mover.stop_event.set()
                 session.stop_base()
                 mover.stop()
             summary = session.close()
-        if pending and interrupted is None:
-            interrupted = f"{pending[0]} during shutdown"
+    interrupted = SIGNAL_REASONS.get(pending[0], pending[0]) if pending else None
     if not summary.path.exists() and interrupted is None:
         raise RigError(f"{summary.path}: stopped before recording started; nothing was written")
     if summary.error:
