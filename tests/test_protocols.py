@@ -270,10 +270,17 @@ def test_sigint_to_rig_run_aborts_the_trial_and_exits_130(tmp_path: Path) -> Non
             "--root", str(tmp_path), "--set", "speeds_cm_s=10", "--set", "trial_s=60"]
     proc = subprocess.Popen(argv, cwd=Path(__file__).parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    deadline = time.monotonic() + 60
-    while not list(tmp_path.rglob("speed_10.mcap")) and time.monotonic() < deadline:
-        time.sleep(0.5)
-    time.sleep(8.0)  # devices streaming, base moving
+    from rig.record.recover import scan
+
+    deadline = time.monotonic() + 120  # an upper bound only: we wait for frames on disk and the base moving
+    moving = False
+    while not moving:
+        assert proc.poll() is None and time.monotonic() < deadline, "the trial never got going"
+        time.sleep(0.2)
+        files = list(tmp_path.rglob("speed_10.mcap"))
+        topics = scan(files[0]).topics if files else {}
+        moving = bool(topics.get("/robot/command")) and topics.get("/lidar/depth", None) is not None \
+            and topics["/lidar/depth"].count >= 60
     proc.send_signal(signal.SIGINT)
     _out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
