@@ -307,6 +307,9 @@ class L515:
             raise RigError(f"{self.bag}: no such RealSense .bag file")
         try:
             self._device = self.context.load_device(str(self.bag))
+            # Before the pipeline starts: in real time, a frame played while the reader thread is not yet
+            # waiting (a busy machine) would be dropped from the import.
+            self._device.as_playback().set_real_time(False)
         except RuntimeError as exc:
             raise RigError(f"{self.bag}: not a readable RealSense .bag ({exc})") from exc
         self.info = device_info(self._device)
