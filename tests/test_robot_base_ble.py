@@ -24,6 +24,8 @@ from drivers.sim.clock import DeviceClock
 from drivers.sim.motion import CommandedBase
 from rig.errors import RigError
 
+pytestmark = pytest.mark.usefixtures("no_collector_pauses")
+
 SCALE_ERROR = RobotBaseSimConfig().odometry.scale_error
 
 

@@ -18,6 +18,9 @@ from rig.check.results import ConformanceReport
 from rig.errors import RigError
 
 
+pytestmark = pytest.mark.usefixtures("no_collector_pauses")
+
+
 async def check_sim(config: RobotBaseSimConfig = RobotBaseSimConfig(), key: bytes = SIM_PAIRING_KEY) -> ConformanceReport:
     air = VirtualAir()  # one air per simulator: runs side by side do not hear each other
     async with RobotBaseSimulator(air, config) as sim:

@@ -18,6 +18,8 @@ from drivers.x4m05.emulator import DEFECTS, X4M05Emulator
 from rig.check.x4m05 import check_port, simulated_device
 from rig.cli import main
 
+pytestmark = pytest.mark.usefixtures("no_collector_pauses")
+
 STREAM_S = 1.0
 
 CLAUSES = [

@@ -148,7 +148,8 @@ def test_disconnect_stops_the_driver_cleanly(radar: X4M05, emulator: X4M05Emulat
     _stream(radar, 2)
     emulator.disconnect()
     assert _wait_for(lambda: radar.state == DriverState.DISCONNECTED)
-    assert radar.test_events[-1].kind == "disconnected"  # type: ignore[attr-defined]
+    # the event is emitted right after the state changes, from the reader thread: wait for it too
+    assert _wait_for(lambda: bool(radar.test_events) and radar.test_events[-1].kind == "disconnected")  # type: ignore[attr-defined]
     assert not radar._reader.is_alive()
     with pytest.raises(RigError, match="disconnected"):
         radar.ping()
