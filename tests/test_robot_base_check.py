@@ -50,18 +50,25 @@ DEFECTS = [
 
 @pytest.fixture(scope="module")
 def reports() -> dict[str, ConformanceReport]:
-    """The conforming simulator and each defective one, checked side by side (each run mostly waits on its base)."""
-    configs = {"conforming": RobotBaseSimConfig()}
-    configs |= {clause: RobotBaseSimConfig(defects=d, **o) for d, o, clause in DEFECTS}
+    """Each defective simulator, checked one after the other.
 
-    async def all_of_them() -> list[ConformanceReport]:
-        return await asyncio.gather(*(check_sim(c) for c in configs.values()))
+    Not side by side: the watchdog, ACK-deadline and travel clauses are real time, and nine bases and
+    nine checks on one event loop made their timing depend on how busy the machine was (a conforming
+    base then 'tripped' 80 ms late). The collector is frozen for the same reason (tests/conftest.py).
+    """
+    import gc
 
-    return dict(zip(configs, asyncio.run(all_of_them())))
+    configs = {clause: RobotBaseSimConfig(defects=d, **o) for d, o, clause in DEFECTS}
+    gc.collect()
+    gc.freeze()
+    try:
+        return {name: run_check(config) for name, config in configs.items()}
+    finally:
+        gc.unfreeze()
 
 
-def test_the_simulator_passes_every_clause(reports: dict[str, ConformanceReport]) -> None:
-    report = reports["conforming"]
+def test_the_simulator_passes_every_clause() -> None:
+    report = run_check()
     assert [r.what for r in report.results] == list(check.CLAUSES)
     assert failed(report) == [], [(r.what, r.detail) for r in report.failures()]
     assert report.exit_code() == 0
@@ -69,6 +76,7 @@ def test_the_simulator_passes_every_clause(reports: dict[str, ConformanceReport]
     assert "0.20 m/s" in travel.detail
 
 
+@pytest.mark.slow  # nine real-time runs of the whole contract, ~100 s: `make test-slow`
 @pytest.mark.parametrize("clause", [c for _, _, c in DEFECTS])
 def test_each_injected_defect_fails_exactly_the_clause_that_names_it(reports: dict[str, ConformanceReport], clause: str) -> None:
     report = reports[clause]
