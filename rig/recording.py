@@ -283,6 +283,18 @@ def _iso(ns: int) -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(ns / 1e9)) + f".{ns % 1_000_000_000 // 1_000_000:03d}Z"
 
 
+def read_summary(path: Path, stream: BinaryIO) -> Any:
+    """The MCAP summary of an open recording; a corrupt file or one without a summary (a killed writer)
+    is a one-line RigError pointing at ``rig recover``."""
+    try:
+        summary = SeekingReader(stream).get_summary()
+    except READ_ERRORS as exc:
+        raise RigError(f"{path}: corrupt MCAP ({type(exc).__name__}: {exc}); run `rig recover {path}`") from None
+    if summary is None:
+        raise RigError(f"{path}: MCAP has no summary (killed writer?); run `rig recover {path}`")
+    return summary
+
+
 def iter_checked_messages(path: str | Path, wanted: list[str] | None = None, decode: bool = False,
                           damage: list[Damage] | None = None) -> Iterator[tuple[Any, Any, Any, Any]]:
     """(schema, channel, message, decoded or None) chunk by chunk in file order, every chunk's CRC checked.
@@ -293,12 +305,7 @@ def iter_checked_messages(path: str | Path, wanted: list[str] | None = None, dec
     """
     path = Path(path)
     with _open(path) as stream:
-        try:
-            summary = SeekingReader(stream).get_summary()
-        except READ_ERRORS as exc:
-            raise RigError(f"{path}: corrupt MCAP ({type(exc).__name__}: {exc}); try `rig recover {path}`") from None
-        if summary is None:
-            raise RigError(f"{path}: MCAP has no summary (killed writer?); run `rig recover {path}`")
+        summary = read_summary(path, stream)
         channels = {cid: ch for cid, ch in summary.channels.items() if wanted is None or ch.topic in wanted}
         factories = decoders() if decode else []
         cache: dict[int, Any] = {}

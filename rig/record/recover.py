@@ -28,7 +28,7 @@ from rig.errors import RigError
 from rig.format import META_CLOCK_CONFIG, PROFILE, topics
 from rig.outputs import atomic_output
 from rig.recording import READ_ERRORS as _FILE_ERRORS
-from rig.recording import Damage, _open
+from rig.recording import Damage, _open, read_summary
 
 
 @dataclass
@@ -270,16 +270,9 @@ def read_sync_records(path: str | Path) -> dict[str, Any]:
 
 def inspect(path: str | Path) -> dict[str, Any]:
     """A summary like ``mcap info`` plus rates, gaps, drops, clock-sync quality and the metadata."""
-    from mcap.reader import make_reader
-
     path = Path(path)
     with _open(path) as stream:
-        try:
-            summary = make_reader(stream).get_summary()
-        except _FILE_ERRORS as exc:
-            raise RigError(f"{path}: corrupt MCAP ({type(exc).__name__}: {exc}); run `rig recover {path}`") from None
-    if summary is None:
-        raise RigError(f"{path}: no summary (the writer was killed?); run `rig recover {path}`")
+        summary = read_summary(path, stream)
     result = scan(path, keep_times=True)
     counters = _final_counters(result.metadata)
     dropped = counters.get("dropped", {}) if isinstance(counters.get("dropped"), dict) else {}
