@@ -119,34 +119,33 @@ def _add_analyze(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_lazy_commands(p: argparse.ArgumentParser, command: str, table: dict,
+                       extra: Callable[[argparse.ArgumentParser], None] | None = None) -> None:
+    """One sub-command per row of a lazy table (rig/lazy_commands.py): each declares its own options in
+    the module it runs, and importing those is slow, so only the one on this command line is loaded."""
+    sub = p.add_subparsers(dest=f"{command}_name", required=True)
+    wanted = _ARGV[1] if len(_ARGV) > 1 and _ARGV[0] == command else None
+    for name, (help_text, _module, add_arguments, runner) in table.items():
+        c = sub.add_parser(name, help=help_text)
+        if name == wanted:
+            add_arguments(c)
+            if extra is not None:
+                extra(c)
+        c.set_defaults(func=runner)
+
+
 def _add_bench(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="benchmarks: accuracy and speed targets, printed as tables (--json)")
-    bsub = p.add_subparsers(dest="bench_name", required=True)
     from rig.bench import BENCHMARKS
 
-    # Each benchmark declares its own options (--json among them) in the module it measures;
-    # importing those is slow, so it happens only when the command line is a `bench` one.
-    wanted = _ARGV[1] if len(_ARGV) > 1 and _ARGV[0] == "bench" else None
-    for name, (help_text, module, add_arguments, runner) in BENCHMARKS.items():
-        b = bsub.add_parser(name, help=help_text)
-        if name == wanted:
-            add_arguments(b)
-        b.set_defaults(func=runner)
+    p = sub.add_parser("bench", help="benchmarks: accuracy and speed targets, printed as tables (--json)")
+    _add_lazy_commands(p, "bench", BENCHMARKS)
 
 
 def _add_check(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("check", help="firmware conformance: run a device's PROTOCOL.md contract against it (pass/fail table)")
-    csub = p.add_subparsers(dest="check_name", required=True)
     from rig.check import CHECKS
 
-    # Like the benchmarks, a check's options (and its driver imports) load only for its own command line.
-    wanted = _ARGV[1] if len(_ARGV) > 1 and _ARGV[0] == "check" else None
-    for name, (help_text, _module, add_arguments, runner) in CHECKS.items():
-        c = csub.add_parser(name, help=help_text)
-        if name == wanted:
-            add_arguments(c)
-            add_rig_option(c)
-        c.set_defaults(func=runner)
+    p = sub.add_parser("check", help="firmware conformance: run a device's PROTOCOL.md contract against it (pass/fail table)")
+    _add_lazy_commands(p, "check", CHECKS, extra=add_rig_option)
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
