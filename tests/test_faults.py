@@ -355,3 +355,21 @@ def test_two_ctrl_c_in_a_row_still_close_the_recording_with_the_base_stopped(tmp
 
     commands = [json.loads(m.data) for _s, _c, m, _d in iter_checked_messages(out, ["/robot/command"])]
     assert commands[-1]["command"] == "stop" and commands[-1]["ok"]
+
+
+def _leaf_commands() -> list[list[str]]:
+    from rig.bench import BENCHMARKS
+    from rig.check import CHECKS
+
+    parser = cli.build_parser(["--help"])
+    top = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")  # noqa: SLF001
+    leaves = [[name] for name in top.choices if name not in ("bench", "check")]
+    return leaves + [["bench", n] for n in BENCHMARKS] + [["check", n] for n in CHECKS]
+
+
+@pytest.mark.parametrize("argv", _leaf_commands(), ids=" ".join)
+def test_every_command_s_help_prints_without_a_traceback(argv: list[str], capsys) -> None:
+    with pytest.raises(SystemExit) as done:
+        cli.main([*argv, "--help"])
+    assert done.value.code == 0
+    assert "usage: rig" in capsys.readouterr().out
