@@ -1,7 +1,7 @@
 """The session archive: ``<root>/<date>/<session>/<trial>.mcap`` and a SQLite catalog of them.
 
 The catalog (``<root>/catalog.sqlite``) knows every session (participant pseudonym, protocol,
-conditions, devices) and trial (file, sha256, duration, devices, completeness, scores), so a
+conditions, devices) and trial (file, sha256, duration, devices, completeness, quality, scores), so a
 study can be queried, re-verified byte for byte, and exported without opening the recordings.
 The root is ``$RIG_RECORDINGS`` or ``./recordings`` unless given.
 
@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rig.errors import RigError
+from rig.strict_json import dumps as strict_dumps
 
 if TYPE_CHECKING:
     from rig.recording import RecordingInfo
@@ -40,15 +41,20 @@ log = logging.getLogger(__name__)
 # rig.recording (mcap, protobuf, numpy) is imported where files are read, so that building
 # the CLI parser (which declares `rig sessions` from here) stays fast.
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """2: trials are catalogued as ``recording`` before their first byte, carry the reason a trial ended
-early (``reason``) and, once recovered, the killed file they were rebuilt from (``original``)."""
+early (``reason``) and, once recovered, the killed file they were rebuilt from (``original``).
+3: a trial recorded whole but outside the rig profile's quality limits is ``degraded``; every trial
+carries its measured quality numbers, verdict and reasons (``quality``, JSON, :mod:`rig.quality`)."""
 CATALOG_NAME = "catalog.sqlite"
 MANIFEST_NAME = "manifest.json"
 LOCK_NAME = ".rig-session.lock"
-STATUSES = ("recording", "complete", "aborted", "interrupted", "recovered")
-"""``recording``: a writer is (or was, if it was killed) recording it; ``interrupted``: its writer died
-or its file could not be closed; ``recovered``: rebuilt from an interrupted file by ``rig recover``."""
+STATUSES = ("recording", "complete", "degraded", "aborted", "interrupted", "recovered")
+"""``recording``: a writer is (or was, if it was killed) recording it; ``degraded``: recorded whole, but
+outside the quality limits (the reasons are in its ``quality``); ``interrupted``: its writer died or its
+file could not be closed; ``recovered``: rebuilt from an interrupted file by ``rig recover``."""
+FINISHED = ("complete", "degraded")
+"""Recorded as planned, to the end: a resumed session does not record these again."""
 ENV_ROOT = "RIG_RECORDINGS"
 
 _SCHEMA = """
@@ -73,11 +79,12 @@ CREATE TABLE IF NOT EXISTS trials (
     duration_s REAL,
     devices TEXT NOT NULL DEFAULT '[]',
     conditions TEXT NOT NULL DEFAULT '{}',
-    status TEXT NOT NULL CHECK (status IN ('recording', 'complete', 'aborted', 'interrupted', 'recovered')),
+    status TEXT NOT NULL CHECK (status IN ('recording', 'complete', 'degraded', 'aborted', 'interrupted', 'recovered')),
     scores TEXT,
     added_at TEXT NOT NULL,
     reason TEXT NOT NULL DEFAULT '',
-    original TEXT NOT NULL DEFAULT ''
+    original TEXT NOT NULL DEFAULT '',
+    quality TEXT
 );
 CREATE INDEX IF NOT EXISTS trials_by_session ON trials(session_id);
 """
@@ -194,6 +201,12 @@ class Trial:
     """Why the trial ended early (Ctrl-C, a lost device, …); empty for a complete one."""
     original: str = ""
     """For a recovered trial: the interrupted file it was rebuilt from (relative to the root)."""
+    quality: dict[str, Any] | None = None
+    """The quality gates' numbers, ``status`` (ok | degraded) and ``reasons`` (:mod:`rig.quality`); None if never gated."""
+
+    @property
+    def quality_reasons(self) -> list[str]:
+        return list((self.quality or {}).get("reasons") or [])
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -275,13 +288,15 @@ class Archive:
             row = self.db.execute("SELECT max(version) AS v FROM schema_version").fetchone()
             if row["v"] is None:
                 self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
-            elif row["v"] == 1:  # SQLite cannot alter a CHECK: rebuild the trials table with the new columns
-                self.db.execute("ALTER TABLE trials RENAME TO trials_v1")
+            elif row["v"] < SCHEMA_VERSION:  # SQLite cannot alter a CHECK: rebuild the trials table, new columns too
+                old = [r["name"] for r in self.db.execute("PRAGMA table_info(trials)")]
+                self.db.execute("ALTER TABLE trials RENAME TO trials_old")
+                self.db.execute("DROP INDEX IF EXISTS trials_by_session")
                 self.db.executescript(_SCHEMA)
-                self.db.execute("INSERT INTO trials(id, session_id, name, path, sha256, size_bytes, duration_s, devices, "
-                                "conditions, status, scores, added_at) SELECT id, session_id, name, path, sha256, "
-                                "size_bytes, duration_s, devices, conditions, status, scores, added_at FROM trials_v1")
-                self.db.execute("DROP TABLE trials_v1")
+                new = [r["name"] for r in self.db.execute("PRAGMA table_info(trials)")]
+                common = ", ".join(c for c in new if c in old)
+                self.db.execute(f"INSERT INTO trials({common}) SELECT {common} FROM trials_old")
+                self.db.execute("DROP TABLE trials_old")
                 self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
             elif row["v"] > SCHEMA_VERSION:
                 raise RigError(f"{self.catalog_path}: catalog schema version {row['v']} is newer than this rig's "
@@ -535,7 +550,7 @@ class Archive:
         return Trial(row["id"], row["session_id"], row["name"], row["path"], row["sha256"], row["size_bytes"],
                      row["duration_s"], json.loads(row["devices"]), json.loads(row["conditions"]), row["status"],
                      json.loads(row["scores"]) if row["scores"] else None, row["added_at"], row["reason"],
-                     row["original"])
+                     row["original"], json.loads(row["quality"]) if row["quality"] else None)
 
     def trials(self, session: str | None = None, status: str | None = None) -> list[Trial]:
         rows = self.db.execute(
@@ -554,6 +569,18 @@ class Archive:
             return None
         row = self.db.execute("SELECT * FROM trials WHERE path = ?", (relative,)).fetchone()
         return self._trial(row) if row else None
+
+    def set_quality(self, trial_id: str, quality: dict[str, Any]) -> Trial:
+        """Store a trial's gated quality (numbers, ``status``, ``reasons``); a trial recorded whole becomes
+        ``degraded`` when the verdict is, and ``complete`` again when a later gate (a rescoring) clears it."""
+        trial = self.trial(trial_id)
+        status = trial.status
+        if status in FINISHED:
+            status = "degraded" if quality.get("status") == "degraded" else "complete"
+        with self._write_transaction():
+            self.db.execute("UPDATE trials SET quality = ?, status = ? WHERE id = ?",
+                            (strict_dumps(quality), status, trial_id))
+        return self.trial(trial_id)
 
     def set_scores(self, trial_id: str, scores: dict[str, Any]) -> Trial:
         self.trial(trial_id)
@@ -596,7 +623,7 @@ class Archive:
                 except RigError as exc:
                     problems.append(Problem(trial.id, path, "unreadable", str(exc)))
                     continue
-                if trial.status == "complete" and trial.scores is None:
+                if trial.status in FINISHED and trial.scores is None:
                     problems.append(Problem(trial.id, path, "unscored", "complete but never scored; rig run --resume "
                                                                         "or rig score scores it"))
             folder = self.session_dir(s)
@@ -674,7 +701,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     show = command("show", help="one session with its trials")
     show.add_argument("session")
     show.add_argument("--json", action="store_true")
-    verify = command("verify", help="re-read every file and its sha256; non-zero exit on any problem")
+    verify = command("verify", help="re-read every file and its sha256; non-zero exit on any problem "
+                                       "(degraded trials are listed with their reasons; their files are intact)")
     verify.add_argument("session", nargs="?")
     export = command("export", help="a session's files and a JSON manifest into a folder or .zip")
     export.add_argument("session")
@@ -710,7 +738,7 @@ def run_sessions(args: argparse.Namespace) -> int:
         if command == "show":
             session, trials = archive.session(args.session), archive.trials(args.session)
             if args.json:
-                print(json.dumps(session.to_json() | {"trials": [t.to_json() for t in trials]}))
+                print(strict_dumps(session.to_json() | {"trials": [t.to_json() for t in trials]}))
                 return 0
             print(f"{session.id}: participant {session.participant}, protocol {session.protocol}, {session.date}, "
                   f"devices {', '.join(session.devices) or '–'}, conditions {json.dumps(session.conditions)}")
@@ -718,14 +746,21 @@ def run_sessions(args: argparse.Namespace) -> int:
                 duration = "–" if t.duration_s is None else f"{t.duration_s:.1f} s"
                 scored = "scored" if t.scores else "not scored"
                 why = f" ({t.reason})" if t.reason else ""
-                print(f"  {t.name}  {t.status}{why}  {duration}  {', '.join(t.devices)}  {scored}  sha256 {t.sha256[:12]}…")
+                quality = "quality " + ((t.quality or {}).get("status") or "not gated")
+                print(f"  {t.name}  {t.status}{why}  {duration}  {', '.join(t.devices)}  {scored}  {quality}  "
+                      f"sha256 {t.sha256[:12]}…")
+                for reason in t.quality_reasons:
+                    print(f"      degraded: {reason}")
             return 0
         if command == "verify":
             problems = archive.verify(args.session)
             for problem in problems:
                 print(problem.line())
-            checked = len(archive.trials(args.session))
-            print(f"{checked} trial(s) checked, {len(problems)} problem(s)")
+            trials = archive.trials(args.session)
+            degraded = [t for t in trials if t.status == "degraded"]
+            for t in degraded:  # the files are intact; their data are outside the quality limits
+                print(f"degraded: {archive.trial_path(t)} (trial {t.id}): {'; '.join(t.quality_reasons)}")
+            print(f"{len(trials)} trial(s) checked, {len(problems)} problem(s), {len(degraded)} degraded")
             return 1 if problems else 0
         if command == "export":
             print(f"wrote {archive.export(args.session, args.output, force=args.force)}")

@@ -15,6 +15,16 @@ from rig.errors import RigError
 if TYPE_CHECKING:
     from rig.run import LiveTrial, SessionResult, TrialResult
 
+STATUS_COLOURS = {"complete": "green", "degraded": "red", "aborted": "red", "skipped": "dim"}
+"""A degraded trial is red like an aborted one: its data are not to be trusted as they are."""
+
+
+def escape(text: str) -> str:
+    """Text shown as it is (a reason may hold brackets that rich would read as markup)."""
+    from rich.markup import escape as rich_escape
+
+    return rich_escape(text)
+
 
 class OperatorConsole:
     """Prompts, countdown, the live status line and progress bar, the plan and the summary (rich)."""
@@ -102,11 +112,13 @@ class OperatorConsole:
     def trial_finished(self, result: TrialResult, planned_s: float) -> None:
         self.done_s += planned_s
         self._stop_live()
-        colour = {"complete": "green", "aborted": "red", "skipped": "dim"}.get(result.status, "white")
+        colour = STATUS_COLOURS.get(result.status, "white")
         pair = result.rate_pair()
         rates = (f"LiDAR {pair.get('lidar_rate_bpm')} bpm, UWB {pair.get('uwb_rate_bpm')} bpm, "
                  f"error {pair.get('rate_error_bpm')} bpm") if pair else (result.error or "not scored")
         self.console.print(f"  {result.name}: [{colour}]{result.status}[/] – {rates}", highlight=False)
+        for reason in result.reasons:
+            self.console.print(f"    [red]degraded:[/] {escape(reason)}", highlight=False)
 
     def _stop_live(self) -> None:
         if self._live is not None:
@@ -128,9 +140,11 @@ class OperatorConsole:
         for t in result.trials:
             pair = t.rate_pair()
             describe = next((p.conditions.describe() for p in result.plan.trials if p.conditions.name == t.name), "")
-            table.add_row(t.name, describe, t.status, num(t.lidar_hz, 1), num(t.uwb_hz, 1),
+            colour = STATUS_COLOURS.get(t.status, "white")
+            note = escape("; ".join(([t.error] if t.error else []) + t.reasons))
+            table.add_row(t.name, describe, f"[{colour}]{t.status}[/]", num(t.lidar_hz, 1), num(t.uwb_hz, 1),
                           num(pair.get("lidar_rate_bpm")), num(pair.get("uwb_rate_bpm")),
-                          num(pair.get("rate_error_bpm"), 3), t.error or "")
+                          num(pair.get("rate_error_bpm"), 3), f"[red]{note}[/]" if t.reasons else note)
         self.console.print(table)
 
 

@@ -2,8 +2,8 @@
 
 A profile names the devices (the L515 by serial number, the X4M05 board by port
 or USB id and serial, the robot base by BLE name or address), the base's safety
-limits, the geometry (where the radar stands relative to the LiDAR) and the
-archive root. It is read with the standard library's :mod:`tomllib`; every key
+limits, the geometry (where the radar stands relative to the LiDAR), the limits of
+the data-quality gates (``[quality]``, :mod:`rig.quality`) and the archive root. It is read with the standard library's :mod:`tomllib`; every key
 is checked at load and a bad one is a one-line :class:`RigError` naming the
 file, the key and the allowed range. Unknown keys are errors, so a typo never
 silently falls back to a default.
@@ -120,12 +120,33 @@ class GeometryProfile:
 
 
 @dataclass(frozen=True)
+class QualityProfile:
+    """Limits of the data-quality gates (:mod:`rig.quality`): a trial outside any of them is catalogued
+    ``degraded`` with the reason, and left out of pooled statistics unless asked for."""
+
+    min_delivered_share: float = key(0.90, "frames delivered per stream, share of its nominal rate (depth: the "
+                                     "[lidar] fps, UWB: the radar's acknowledged rate, base telemetry: 20 Hz)",
+                                     Bound(0.0, 1.0, "share"))
+    max_drop_share: float = key(0.05, "frames dropped per stream (device, driver queue and recorder together), "
+                                "share of the frames the stream should have delivered", Bound(0.0, 1.0, "share"))
+    max_gap_s: float = key(1.0, "longest interval without a message on a stream (to the trial's end included), s",
+                           Bound(0.05, 60.0, "s"))
+    max_clock_scale_ms: float = key(5.0, "clock-fit residual scale per device clock, ms", Bound(0.01, 1000.0, "ms"))
+    max_clock_rejected_share: float = key(0.20, "clock samples rejected as implausible, share of those offered",
+                                          Bound(0.0, 1.0, "share"))
+    max_clock_resets: int = key(0, "clock resets (fit segments after the first) per device clock", Bound(0, 1000, ""))
+    min_tracking_share: float = key(0.90, "frames in which each scored person was registered without a re-seed, "
+                                    "share of the trial's depth frames", Bound(0.0, 1.0, "share"))
+    min_roi_points: int = key(100, "chest/abdomen RoI of each scored person, points", Bound(1, 1_000_000, "points"))
+
+
+@dataclass(frozen=True)
 class ArchiveProfile:
     root: str | None = key(None, "archive root (relative to this file's folder); unset: $RIG_RECORDINGS or ./recordings")
 
 
 SECTIONS: dict[str, type] = {"lidar": LidarProfile, "radar": RadarProfile, "robot_base": RobotBaseProfile,
-                             "geometry": GeometryProfile, "archive": ArchiveProfile}
+                             "geometry": GeometryProfile, "quality": QualityProfile, "archive": ArchiveProfile}
 
 
 @dataclass(frozen=True)
@@ -139,6 +160,7 @@ class RigProfile:
     radar: RadarProfile = field(default_factory=RadarProfile)
     robot_base: RobotBaseProfile = field(default_factory=RobotBaseProfile)
     geometry: GeometryProfile = field(default_factory=GeometryProfile)
+    quality: QualityProfile = field(default_factory=QualityProfile)
     archive: ArchiveProfile = field(default_factory=ArchiveProfile)
 
     @property
@@ -369,6 +391,7 @@ def with_found(profile: RigProfile, *, lidar_serial: str | None = None, radar_po
     return dataclasses.replace(profile, lidar=lidar, radar=radar, robot_base=base)
 
 
-__all__ = ["RigProfile", "LidarProfile", "RadarProfile", "RobotBaseProfile", "GeometryProfile", "ArchiveProfile",
+__all__ = ["RigProfile", "LidarProfile", "RadarProfile", "RobotBaseProfile", "GeometryProfile", "QualityProfile",
+           "ArchiveProfile",
            "SAFETY", "find_profile", "load_profile", "parse_profile", "builtin_profile", "render_profile",
            "with_found", "profile_search_path", "describe_search", "ENV_PROFILE"]

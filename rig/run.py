@@ -12,8 +12,10 @@ The flow (:func:`run_protocol`):
 5. each trial: the operator is prompted to set it up, a :class:`rig.record.session.RecordingSession`
    over the device set records into ``<session dir>/<trial>.mcap``, the base runs its motion profile
    as a task, the console's status line shows elapsed time, frames, drops, UWB rate, clock sync and
-   battery; then the trial is added to the catalog, scored against the UWB reference
-   (:mod:`rig.score`) and the scores stored.
+   battery; then the trial is added to the catalog, gated on its data quality (:mod:`rig.quality`:
+   delivered rates, drops by cause, gaps, clock sync), scored against the UWB reference
+   (:mod:`rig.score`), gated again on its tracking and RoI, and the scores stored. A trial outside
+   the rig profile's ``[quality]`` limits is catalogued ``degraded`` with the reasons.
 
 Ctrl-C, SIGTERM, a lost device or any error: the base is stopped first, then the trial is marked
 aborted in its file (an event and ``outcome`` metadata) and in the catalog, and everything recorded
@@ -46,7 +48,8 @@ from protocols.api import (
     make_plan,
     params_json,
 )
-from rig.archive import Archive, validate_pseudonym
+from rig import quality as gates
+from rig.archive import FINISHED, Archive, validate_pseudonym
 from rig.console import OperatorConsole
 from rig.device_set import DeviceSet, LabDeviceSet
 from rig.errors import RigError
@@ -66,13 +69,20 @@ class TrialResult:
     name: str
     conditions: dict[str, Any]
     status: str
-    """complete | aborted | skipped (finished in an earlier run of a resumed session)"""
+    """complete | degraded (recorded whole, outside the quality limits) | aborted | skipped (finished in an
+    earlier run of a resumed session)"""
     path: Path | None = None
     scores: dict[str, Any] | None = None
     error: str | None = None
     lidar_hz: float | None = None
     uwb_hz: float | None = None
     dropped: int = 0
+    quality: dict[str, Any] | None = None
+    """The gates' numbers, verdict and reasons, as catalogued (:func:`rig.quality.catalog_json`)."""
+
+    @property
+    def reasons(self) -> list[str]:
+        return list((self.quality or {}).get("reasons") or [])
 
     def rate_pair(self) -> dict[str, Any]:
         pairs = (self.scores or {}).get("pairs") or []
@@ -220,13 +230,13 @@ class LiveRig:
 
     def finished(self, name: str) -> bool:
         """A trial of this name (or a retry of it) is complete in the catalog."""
-        return any(t.status == "complete" and (t.name == name or t.name.startswith(f"{name}-"))
+        return any(t.status in FINISHED and (t.name == name or t.name.startswith(f"{name}-"))
                    for t in self.archive.trials(self.session.id))
 
     def _complete(self, name: str, unscored: bool = False) -> Any:
         """The catalogued complete trial of this name or a retry of it (only an unscored one if asked)."""
         return next((t for t in self.archive.trials(self.session.id)
-                     if t.status == "complete" and (t.name == name or t.name.startswith(f"{name}-"))
+                     if t.status in FINISHED and (t.name == name or t.name.startswith(f"{name}-"))
                      and (not unscored or t.scores is None)), None)
 
     def recover_interrupted(self) -> None:
@@ -295,13 +305,15 @@ class LiveRig:
             with deferred_interrupts(on_signal=self._shutdown_notice) as pending:
                 result = self._finish(trial, catalogued.id, error)
             self.results.append(result)
-            if result.status == "complete" and not pending:
+            if result.status in FINISHED and not pending:
                 # Scoring is not part of the safe shutdown: Ctrl-C here leaves the trial complete but
                 # unscored, which --resume (or rig score) scores later.
                 result.scores = self._score(catalogued.id, self.archive.trial_path(catalogued), trial.conditions,
                                             analyses)
                 if "error" in result.scores:
                     result.error = result.scores["error"]
+                gated = self.archive.trial(catalogued.id)
+                result.status, result.quality = gated.status, gated.quality
             self.console.trial_finished(result, planned.duration_s)
             if pending and error is None:
                 raise OperatorAbort(f"{pending[0]} during shutdown")
@@ -341,6 +353,13 @@ class LiveRig:
         except RigError as exc:  # unreadable: catalogued interrupted, with the reason
             result.status, result.error = "aborted", str(exc)
             return result
+        # The recording's gate: what the recorder, the drivers and the clock fits measured (an aborted
+        # trial keeps its status; its numbers are catalogued all the same).
+        measured = gates.measure_session(recording, summary)
+        limits = self.device_set.profile.quality
+        gated = self.archive.set_quality(trial_id, gates.catalog_json(measured, gates.judge(measured, limits), limits))
+        result.status = gated.status if status == "complete" else status
+        result.quality = gated.quality
         return result
 
     def _score(self, trial_id: str, path: Path, conditions: TrialConditions, analyses: Sequence[Analysis]) -> dict[str, Any]:
@@ -357,7 +376,18 @@ class LiveRig:
         except RigError as exc:
             scores = {"error": str(exc)}
         self.archive.set_scores(trial_id, scores)
+        self._gate_scored(trial_id, scores)
         return scores
+
+    def _gate_scored(self, trial_id: str, scores: dict[str, Any]) -> None:
+        """The scoring step's gate: the recording's numbers plus the scored people's tracking and RoI."""
+        tracking = gates.tracking_from_scores(scores)
+        if tracking is None:
+            return
+        measured = gates.TrialQuality.from_json(self.archive.trial(trial_id).quality)
+        measured.tracking = tracking
+        limits = self.device_set.profile.quality
+        self.archive.set_quality(trial_id, gates.catalog_json(measured, gates.judge(measured, limits), limits))
 
 
 # -- the whole run ------------------------------------------------------------------------------

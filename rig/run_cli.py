@@ -1,6 +1,7 @@
 """``rig run``'s command line: arguments in, one protocol session, the result out (table or JSON), the exit code.
 
-Exit codes: 0 every trial completed (or was already); 1 a trial was aborted or failed to score;
+Exit codes: 0 every trial completed (or was already); 1 a trial was aborted, failed to score or is degraded
+(outside the rig profile's ``[quality]`` limits);
 2 a bad command line, a failed plan check or a device missing (``rig: error: …``); 130 Ctrl-C/SIGTERM.
 """
 
@@ -21,16 +22,17 @@ def session_json(result: SessionResult) -> dict[str, Any]:
             "checks": [dataclasses.asdict(c) for c in result.plan.checks],
             "trials": [{"name": t.name, "status": t.status, "path": str(t.path) if t.path else None,
                         "scores": t.scores, "error": t.error, "lidar_hz": t.lidar_hz, "uwb_hz": t.uwb_hz,
-                        "conditions": t.conditions} for t in result.trials]}
+                        "quality": t.quality, "conditions": t.conditions} for t in result.trials]}
 
 
 def cli_run(args: argparse.Namespace) -> int:
-    """``rig run``: exit 0 when every trial completed (or was already), 1 when one was aborted or failed to score."""
+    """``rig run``: exit 0 when every trial completed (or was already), 1 when one was aborted, failed to score
+    or is degraded."""
     result = run_protocol(args.protocol, args.participant, sim=args.sim, overrides=parse_overrides(args.overrides),
                           root=args.root, assume_yes=args.yes, dry_run=args.dry_run, resume=args.resume, rig=args.rig)
     if args.json:
         print(strict_json.dumps(session_json(result)))
-    bad = [t for t in result.trials if t.status == "aborted" or (t.status == "complete" and t.error)]
+    bad = [t for t in result.trials if t.status in ("aborted", "degraded") or (t.status == "complete" and t.error)]
     return 1 if bad else 0
 
 

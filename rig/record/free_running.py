@@ -5,7 +5,9 @@ set until ``--duration`` elapses, Ctrl-C or SIGTERM, a device is lost or the dis
 fails; with ``--speed`` the base drives back and forth (first away from the person)
 within the rig profile's limits, checked like a protocol's plan before anything moves.
 Stopping: the base first, then the readers, then the file, properly closed; a second
-Ctrl-C during that shutdown is remembered, not obeyed.
+Ctrl-C during that shutdown is remembered, not obeyed. Then the recording's data-quality verdict
+(:mod:`rig.quality`, the rig profile's ``[quality]`` limits) is printed: a degraded recording
+exits 1.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from rig.errors import RigError
 from rig.interrupts import deferred_interrupts
 from rig.record.motion import ProfileTask
 from rig.record.recorder import RecordSummary
+from rig.quality import describe_streams, judge, measure_session
 from rig.record.session import RecordingSession, SessionConfig
 
 POLL_S = 0.25
@@ -132,7 +135,8 @@ def _wait(session: RecordingSession, duration_s: float | None, mover: ProfileTas
 
 
 def cli_record(args: argparse.Namespace) -> int:
-    """``rig record``: exit 0 when the recording ran its course, 130 when Ctrl-C/SIGTERM cut it short."""
+    """``rig record``: exit 0 when the recording ran its course, 1 when it is degraded (outside the quality
+    limits), 130 when Ctrl-C/SIGTERM cut it short."""
     from rich.console import Console
 
     from rig.run import choose_device_set
@@ -145,9 +149,14 @@ def cli_record(args: argparse.Namespace) -> int:
                       seed=args.seed)
     console = Console(stderr=True)
     until = f"for {args.duration:g} s" if args.duration else "until Ctrl-C"
-    summary, interrupted = record_free_running(device_set, run, on_started=lambda _s: console.print(
-        f"recording to {output} {until}: all devices streaming ({device_set.source}, profile "
-        f"{device_set.profile.name})", soft_wrap=True))
+    started: list[RecordingSession] = []
+
+    def on_started(session: RecordingSession) -> None:
+        started.append(session)
+        console.print(f"recording to {output} {until}: all devices streaming ({device_set.source}, profile "
+                      f"{device_set.profile.name})", soft_wrap=True)
+
+    summary, interrupted = record_free_running(device_set, run, on_started=on_started)
     if not summary.path.exists():
         print(f"rig: {interrupted} before recording started; nothing was written", file=sys.stderr)
         return 130
@@ -155,7 +164,15 @@ def cli_record(args: argparse.Namespace) -> int:
     dropped = sum(summary.dropped.values())
     print(f"wrote {summary.path}: {total} messages over {summary.seconds:.1f} s, {dropped} dropped, "
           f"{summary.bytes_written / 1e6:.1f} MB" + (f" (interrupted: {interrupted})" if interrupted else ""))
-    return 130 if interrupted else 0
+    verdict = None
+    if started:
+        measured = measure_session(started[0], summary)
+        verdict = judge(measured, started[0].profile.quality)
+        print(f"quality: {verdict.status} ({describe_streams(measured)})"
+              + "".join(f"\n  degraded: {r}" for r in verdict.reasons))
+    if interrupted:
+        return 130
+    return 1 if verdict is not None and verdict.degraded else 0
 
 
 __all__ = ["FreeRunning", "record_free_running", "cli_record", "check_free_running"]

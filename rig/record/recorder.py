@@ -77,6 +77,16 @@ class TopicCounters:
 
     dropped: int = 0
     late: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+    max_gap_ns: int = 0
+    """Longest interval between two written messages' log_time (the quality gates' gap, measured once here)."""
+
+    def written(self, log_time_ns: int) -> None:
+        if self.last_ns is not None:
+            self.max_gap_ns = max(self.max_gap_ns, log_time_ns - self.last_ns)
+        self.first_ns = log_time_ns if self.first_ns is None else min(self.first_ns, log_time_ns)
+        self.last_ns = log_time_ns if self.last_ns is None else max(self.last_ns, log_time_ns)
 
 
 @dataclass
@@ -91,6 +101,10 @@ class RecordSummary:
     bytes_written: int
     error: str | None = None
     devices: dict[str, Any] = field(default_factory=dict)
+    span_ns: dict[str, list[int]] = field(default_factory=dict)
+    """First and last log_time written per queued topic."""
+    max_gap_s: dict[str, float] = field(default_factory=dict)
+    """Longest interval between two written messages per queued topic."""
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -336,8 +350,10 @@ class Recorder:
             for item in stream.take(64):
                 with self._write_lock:
                     item.write(self._writer)
+                counter = self._counter(item.topic)
+                counter.written(item.log_time_ns)
                 if self.now_ns() - item.log_time_ns > late_ns:
-                    self._counter(item.topic).late += 1
+                    counter.late += 1
                 written += 1
         return written
 
@@ -370,6 +386,8 @@ class Recorder:
             "messages": dict(sorted(written.items())),
             "dropped": {t: c.dropped for t, c in items},
             "late": {t: c.late for t, c in items},
+            "span_ns": {t: [c.first_ns, c.last_ns] for t, c in items if c.first_ns is not None},
+            "max_gap_s": {t: round(c.max_gap_ns / 1e9, 6) for t, c in items if c.first_ns is not None},
             "queue_depth": {name: len(s) for name, s in self._streams.items()},
             "bytes_written": self._bytes_written(),
             "devices": devices,
@@ -435,7 +453,8 @@ class Recorder:
                              dropped={t: n for t, n in stats["dropped"].items() if n},
                              late={t: n for t, n in stats["late"].items() if n},
                              bytes_written=self.path.stat().st_size if self.path.exists() else 0,
-                             error=self.error, devices=stats["devices"])
+                             error=self.error, devices=stats["devices"], span_ns=stats["span_ns"],
+                             max_gap_s=stats["max_gap_s"])
 
     def __enter__(self) -> "Recorder":
         return self.start()

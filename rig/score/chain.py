@@ -62,6 +62,8 @@ class ScoreReport:
     uwb_targets: int
     pairs: list[PairScore]
     warnings: list[str] = field(default_factory=list)
+    tracking: list[dict[str, int]] = field(default_factory=list)
+    """Per scored LiDAR target: frames registered, re-seeds, failed frames, RoI points (the quality gates' input)."""
 
     def to_json(self) -> dict[str, Any]:
         def clean(value: Any) -> Any:
@@ -155,8 +157,12 @@ def score_recording(path: str | Path, config: ScoreConfig = ScoreConfig()) -> Sc
     if len(lidar.targets) != len(radar):
         warnings.append(f"{len(lidar.targets)} LiDAR targets but {len(radar)} UWB reflectors; unpaired ones are not scored")
     scores = [_score_pair(lidar.targets[li], radar[ui], li, ui, config) for li, ui in matched.pairs]
+    tracking = [{"target": li, "frames_total": lidar.frames, "frames": lidar.targets[li].frames,
+                 "reseeds": lidar.targets[li].reseeds, "failed_frames": lidar.targets[li].failed_frames,
+                 "roi_points": lidar.targets[li].roi_points} for li, _ui in matched.pairs]
     return ScoreReport(path=str(path), overlap_s=matched.overlap_s, association=matched.rule,
-                       lidar_targets=len(lidar.targets), uwb_targets=len(radar), pairs=scores, warnings=warnings)
+                       lidar_targets=len(lidar.targets), uwb_targets=len(radar), pairs=scores, warnings=warnings,
+                       tracking=tracking)
 
 
 def _score_pair(target: TargetResult, radar: UwbRespiration, li: int, ui: int, config: ScoreConfig) -> PairScore:

@@ -27,7 +27,8 @@ def catalog_scores(report: ScoreReport) -> dict[str, Any]:
     series = {"window_times_s", "lidar_window_bpm", "uwb_window_bpm"}
     data = report.to_json()
     return {"overlap_s": data["overlap_s"], "association": data["association"],
-            "pairs": [{k: v for k, v in p.items() if k not in series} for p in data["pairs"]]}
+            "pairs": [{k: v for k, v in p.items() if k not in series} for p in data["pairs"]],
+            "tracking": data.get("tracking", [])}
 
 
 def _targets(target: str, root: str | None) -> tuple[list[Path], Any]:
