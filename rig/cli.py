@@ -207,6 +207,8 @@ def _add_score(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--truth-masks", action="store_true", help="use the simulator's masks instead of segmentation")
     p.add_argument("--window", type=float, default=None, help="rate window, s (default 20)")
     p.add_argument("--hop", type=float, default=None, help="rate window hop, s (default 2)")
+    p.add_argument("--include-degraded", action="store_true",
+                   help="pool a session's degraded trials too (left out of the pooled statistics by default)")
 
     def run(args: argparse.Namespace) -> int:
         from rig.score import run_score
@@ -243,6 +245,7 @@ def _add_inspect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("inspect", help="summarise a recording: topics, counts, rates, gaps, drops, clock sync, metadata")
     p.add_argument("file", help="an .mcap recording")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_rig_option(p)  # whose [quality] limits judge it (default: the ones it was recorded under)
 
     def run(args: argparse.Namespace) -> int:
         from rig.record.recover import cli_inspect

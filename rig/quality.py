@@ -206,9 +206,9 @@ def stream_reasons(s: StreamQuality, limits: QualityProfile) -> list[str]:
     """Delivered rate against nominal, drops by cause, the longest gap."""
     reasons = []
     if s.delivered == 0:
-        return [f"{s.stream}: no messages ({s.nominal_hz:g} Hz nominal)"]
+        return [f"{s.stream}: no messages ({s.nominal_hz:.4g} Hz nominal)"]
     if s.nominal_hz > 0 and s.delivered_share < limits.min_delivered_share:
-        reasons.append(f"{s.stream} {s.delivered_hz:.1f} Hz of {s.nominal_hz:g} Hz nominal ({_pct(s.delivered_share)}; "
+        reasons.append(f"{s.stream} {s.delivered_hz:.1f} Hz of {s.nominal_hz:.4g} Hz nominal ({_pct(s.delivered_share)}; "
                        f"limit ≥ {_pct(limits.min_delivered_share)})")
     if s.dropped and s.drop_share > limits.max_drop_share:
         causes = ", ".join(f"{cause} {s.drops.get(cause, 0)}" for cause in DROP_CAUSES)
@@ -257,7 +257,7 @@ def judge(quality: TrialQuality, limits: QualityProfile) -> Verdict:
 
 def describe_streams(quality: TrialQuality) -> str:
     """One line of what each stream delivered against nominal, and its drops (the console's and ``rig record``'s)."""
-    return ", ".join(f"{s.stream} {s.delivered_hz:.1f}/{s.nominal_hz:g} Hz ({s.dropped} dropped)"
+    return ", ".join(f"{s.stream} {s.delivered_hz:.1f}/{s.nominal_hz:.4g} Hz ({s.dropped} dropped)"
                      for s in quality.streams)
 
 

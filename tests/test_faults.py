@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from rig import cli
-from rig.archive import Archive
+from rig.archive import SCHEMA_VERSION, Archive
 from rig.errors import RigError
 from rig.recording import RecordingWriter, read_info
 
@@ -192,7 +192,7 @@ def test_a_version_1_catalog_is_migrated_keeping_every_trial(tmp_path: Path) -> 
         arch.mark_trial("s1/a", "interrupted", "writer killed")  # the new statuses are allowed
         assert arch.trial("s1/a").status == "interrupted"
         version = arch.db.execute("SELECT max(version) AS v FROM schema_version").fetchone()["v"]
-    assert version == 2
+    assert version == SCHEMA_VERSION
 
 
 def test_a_trial_that_never_wrote_a_byte_is_forgotten_but_one_with_a_file_is_not(tmp_path: Path) -> None:

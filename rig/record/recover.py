@@ -1,5 +1,11 @@
 """``rig recover`` (a killed writer's file → a valid MCAP) and ``rig inspect`` (what a recording holds).
 
+``rig inspect`` also judges the recording's data quality (:mod:`rig.quality`): each stream's delivered
+rate against its nominal one, its drops by cause (device, driver queue, recorder, from the final
+``recorder`` metadata), its longest gap, the refitted clocks, and, when ``<trial>.score.json`` lies
+beside it, the scored people's tracking; against the ``[quality]`` limits the file was recorded under
+(its ``rig`` metadata) or ``--rig``'s.
+
 A writer killed mid-trial leaves every chunk it flushed, but no summary
 section, no data-end record and no closing magic. The records before the cut
 are intact, so a streaming read (``mcap.stream_reader.StreamReader``, the
@@ -27,6 +33,9 @@ from mcap.writer import CompressionType, Writer
 from rig.errors import RigError
 from rig.format import META_CLOCK_CONFIG, PROFILE, topics
 from rig.outputs import atomic_output
+from rig.profile import QualityProfile
+from rig.quality import (TrialQuality, catalog_json, clock_quality, judge, limits_from_metadata, nominal_from_metadata,
+                         streams_from_counters, tracking_from_scores)
 from rig.recording import READ_ERRORS as _FILE_ERRORS
 from rig.recording import Damage, _open, read_summary
 
@@ -198,6 +207,10 @@ class TopicReport:
     """Intervals longer than 3× the median interval."""
     max_gap_s: float
     dropped: int
+    """All causes together (see ``drops``)."""
+    drops: dict[str, int] = field(default_factory=dict)
+    """By cause, for the device streams: device, driver queue, recorder; else the recorder's only."""
+    nominal_hz: float | None = None
 
 
 def _topic_report(topic: str, channel: Channel, schema: Schema | None, scan_: TopicScan,
@@ -230,18 +243,11 @@ def _loads(value: str) -> Any:
 
 
 def sync_quality(path: Path) -> dict[str, dict[str, Any]]:
-    """Refit each device clock from its /clock/<device> samples (what ``resync`` would do)."""
+    """Refit each device clock from its /clock/<device> samples (what ``resync`` would do), as the gates see it."""
     from rig.clock import resync
 
-    out: dict[str, dict[str, Any]] = {}
-    for device, record in read_sync_records(path).items():
-        sync = resync(record)
-        segments = sync.segments
-        last = segments[-1] if segments else None
-        out[device] = {"samples": len(record.samples), "segments": len(segments), "rejected": sync.rejected,
-                       "drift_ppm": last.drift_ppm if last else math.nan,
-                       "scale_ms": last.scale_s * 1e3 if last else math.nan}
-    return out
+    return {device: clock_quality(device, resync(record)).to_json()
+            for device, record in read_sync_records(path).items()}
 
 
 def read_sync_records(path: str | Path) -> dict[str, Any]:
@@ -268,22 +274,65 @@ def read_sync_records(path: str | Path) -> dict[str, Any]:
             for d in configs}
 
 
-def inspect(path: str | Path) -> dict[str, Any]:
-    """A summary like ``mcap info`` plus rates, gaps, drops, clock-sync quality and the metadata."""
+def _file_quality(path: Path, result: ScanResult, counters: dict[str, Any], metadata: dict[str, Any],
+                  sync: dict[str, dict[str, Any]], limits: QualityProfile | None) -> dict[str, Any]:
+    """The quality gates over the file: its messages and gaps as read, the final drop counters, the refitted clocks."""
+    dropped = counters.get("dropped") if isinstance(counters.get("dropped"), dict) else {}
+    devices = counters.get("devices") if isinstance(counters.get("devices"), dict) else {}
+    spans, gaps = {}, {}
+    for topic, t in result.topics.items():
+        if t.count:
+            times = np.sort(np.asarray(t.times, dtype=np.int64))
+            spans[topic] = [int(times[0]), int(times[-1])]
+            gaps[topic] = float(np.diff(times).max() / 1e9) if times.size >= 2 else 0.0
+    measured = TrialQuality(
+        streams_from_counters({k: v.count for k, v in result.topics.items()}, dropped, spans, gaps, devices,
+                              nominal_from_metadata(metadata)),
+        [TrialQuality.from_json({"clocks": [q]}).clocks[0] for q in sync.values()],
+        tracking_from_scores(_score_beside(path)))
+    limits = limits or limits_from_metadata(metadata)
+    return catalog_json(measured, judge(measured, limits), limits)
+
+
+def _score_beside(path: Path) -> dict[str, Any] | None:
+    """``<trial>.score.json`` beside the recording (``rig score`` writes it), for the tracking numbers."""
+    score = path.with_name(path.stem + ".score.json")
+    try:
+        data = json.loads(score.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def inspect(path: str | Path, limits: QualityProfile | None = None) -> dict[str, Any]:
+    """A summary like ``mcap info`` plus rates, gaps, drops by cause, clock-sync quality, the data-quality
+    verdict (against ``limits``, else the ones the file was recorded under) and the metadata."""
     path = Path(path)
     with _open(path) as stream:
         summary = read_summary(path, stream)
     result = scan(path, keep_times=True)
     counters = _final_counters(result.metadata)
     dropped = counters.get("dropped", {}) if isinstance(counters.get("dropped"), dict) else {}
-    topics = [_topic_report(ch.topic, ch, result.schemas.get(ch.schema_id), result.topics[ch.topic],
-                            int(dropped.get(ch.topic, 0))) for ch in sorted(result.channels.values(), key=lambda c: c.topic)]
+    metadata = {m.name: {k: _loads(v) for k, v in m.metadata.items()} for m in result.metadata}
+    sync = sync_quality(path)
+    quality = _file_quality(path, result, counters, metadata, sync, limits)
+    streams = {s["topic"]: s for s in quality["streams"]}
+    topics = []
+    for ch in sorted(result.channels.values(), key=lambda c: c.topic):
+        report = _topic_report(ch.topic, ch, result.schemas.get(ch.schema_id), result.topics[ch.topic],
+                               int(dropped.get(ch.topic, 0)))
+        stream = streams.get(ch.topic)
+        report.drops = dict(stream["drops"]) if stream else ({"recorder": report.dropped} if report.dropped else {})
+        report.dropped = sum(report.drops.values())
+        report.nominal_hz = stream["nominal_hz"] if stream else None
+        topics.append(report)
     return {
         "path": str(path), "bytes": path.stat().st_size, "span": result.span_ns,
         "messages": sum(t.count for t in topics), "topics": topics,
         "dropped": dropped, "late": counters.get("late", {}),
-        "sync": sync_quality(path),
-        "metadata": {m.name: {k: _loads(v) for k, v in m.metadata.items()} for m in result.metadata},
+        "sync": sync,
+        "quality": quality,
+        "metadata": metadata,
         "attachments": [(a.name, a.media_type, len(a.data)) for a in result.attachments],
         "chunks": summary.statistics.chunk_count if summary.statistics else 0,
         "damaged": [{"start_ns": d.start_ns, "end_ns": d.end_ns, "reason": d.reason, "line": d.line()}
@@ -293,9 +342,15 @@ def inspect(path: str | Path) -> dict[str, Any]:
 
 def cli_inspect(args: Any) -> int:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
-    report = inspect(args.file)
+    limits = None
+    if getattr(args, "rig", None) is not None:
+        from rig.profile import find_profile
+
+        limits = find_profile(args.rig).quality
+    report = inspect(args.file, limits)
     if getattr(args, "json", False):
         from rig import strict_json
 
@@ -308,17 +363,39 @@ def cli_inspect(args: Any) -> int:
         console = Console(width=200)
     console.print(f"[bold]{report['path']}[/bold]  {report['bytes'] / 1e6:.1f} MB, {report['chunks']} chunks, "
                   f"{report['messages']} messages, {_fmt_span(report['span'])}")
-    table = Table("topic", "schema", "messages", "rate Hz", "gaps", "max gap s", "dropped")
+    table = Table("topic", "schema", "messages", "rate Hz", "nominal Hz", "gaps", "max gap s",
+                  "dropped (device / driver queue / recorder)")
+    streams = {s["topic"]: s for s in report["quality"]["streams"]}
     for t in report["topics"]:
-        table.add_row(t.topic, t.schema or t.encoding, str(t.count), f"{t.rate_hz:.2f}", str(t.gaps),
-                      f"{t.max_gap_s:.3f}", str(t.dropped))
+        stream = streams.get(t.topic)
+        rate = f"{t.rate_hz:.2f}" if math.isfinite(t.rate_hz) else "–"
+        nominal = "–" if stream is None else f"{stream['nominal_hz']:.4g}"
+        if stream is not None:
+            share = stream["delivered_share"]
+            rate = f"{stream['delivered_hz']:.2f}" + (f" ({share * 100:.0f} %)" if share is not None else "")
+        causes = t.drops
+        dropped = (f"{t.dropped} ({causes.get('device', 0)} / {causes.get('driver queue', 0)} / "
+                   f"{causes.get('recorder', 0)})") if stream is not None else str(t.dropped)
+        table.add_row(t.topic, t.schema or t.encoding, str(t.count), rate, nominal, str(t.gaps),
+                      f"{t.max_gap_s:.3f}", dropped)
     console.print(table)
     if report["sync"]:
         sync = Table("clock", "samples", "segments", "rejected", "drift ppm", "fit scale ms")
+
+        def num(value: float | None, spec: str) -> str:
+            return "–" if value is None else format(value, spec)
+
         for device, q in report["sync"].items():
-            sync.add_row(device, str(q["samples"]), str(q["segments"]), str(q["rejected"]),
-                         f"{q['drift_ppm']:+.1f}", f"{q['scale_ms']:.3f}")
+            sync.add_row(device, str(q["samples"]), str(q["segments"]), f"{q['rejected']} of {q['accepted'] + q['rejected']}",
+                         num(q["drift_ppm"], "+.1f"), num(q["scale_ms"], ".3f"))
         console.print(sync)
+    quality = report["quality"]
+    if quality["status"] == "degraded":
+        console.print("[bold red]quality: degraded[/]", highlight=False)
+        for reason in quality["reasons"]:
+            console.print(f"  [red]degraded:[/] {escape(reason)}", highlight=False, soft_wrap=True)
+    else:
+        console.print("[bold green]quality: ok[/] " + escape("(within the [quality] limits)"), highlight=False)
     for name, values in report["metadata"].items():
         if name == "recorder":
             continue
