@@ -760,7 +760,8 @@ def run_sessions(args: argparse.Namespace) -> int:
             degraded = [t for t in trials if t.status == "degraded"]
             for t in degraded:  # the files are intact; their data are outside the quality limits
                 print(f"degraded: {archive.trial_path(t)} (trial {t.id}): {'; '.join(t.quality_reasons)}")
-            print(f"{len(trials)} trial(s) checked, {len(problems)} problem(s), {len(degraded)} degraded")
+            print(f"{len(trials)} trial(s) checked, {len(problems)} problem(s)"
+                  + (f", {len(degraded)} degraded" if degraded else ""))
             return 1 if problems else 0
         if command == "export":
             print(f"wrote {archive.export(args.session, args.output, force=args.force)}")
