@@ -162,10 +162,14 @@ class AnalysisResult:
     frames_without_person: int
     stage_ms: dict[str, float]
     warnings: list[str] = field(default_factory=list)
+    start_ns: int | None = None
+    """The first frame's stamp (its ``log_time``): every ``t_s`` of the result counts from here, so
+    outputs go back onto the recording's timeline as ``start_ns + t_s``. None when no frame was seen."""
 
     def to_json(self) -> dict[str, Any]:
         return {
             "frames": self.frames,
+            "start_ns": self.start_ns,
             "duration_s": round(self.duration_s, 3),
             "targets": [t.summary() for t in self.targets],
             "frames_without_person": self.frames_without_person,
@@ -382,7 +386,8 @@ class Analyzer:
         warnings = list(self.warnings)
         if self.frames_without_person:
             warnings.append(f"{self.frames_without_person} of {self.frames} frames had no person and were skipped")
-        return AnalysisResult(self.frames, duration, results, self.frames_without_person, stage_ms, warnings)
+        return AnalysisResult(self.frames, duration, results, self.frames_without_person, stage_ms, warnings,
+                              start_ns=self.first_stamp)
 
 
 def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = PipelineConfig(), segmenter: Any = None,

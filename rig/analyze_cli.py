@@ -12,7 +12,8 @@ from pipeline.analyze import AnalysisResult, PipelineConfig, analyze_frames, fra
 from pipeline.roi import RoiSpec
 from rig import recording
 from rig.errors import RigError
-from rig.format import topics
+from rig.outputs import check_output
+from rig.pipeline_outputs import write_pipeline_outputs
 from rig.progress import progress_bar
 
 
@@ -23,23 +24,6 @@ def _truth_rates(path: Path) -> list[float] | None:
     trial = recording.read_info(path).metadata.get("trial", {})
     rates = trial.get("truth_mean_rate_bpm")
     return list(rates) if isinstance(rates, list) else None
-
-
-def write_outputs(result: AnalysisResult, output: Path) -> None:
-    """Translations, y(t) and rates back to MCAP, so Foxglove can plot them against the input."""
-    with recording.RecordingWriter(output) as writer:
-        writer.add_metadata("analysis", {"targets": len(result.targets), "frames": result.frames})
-        for target in result.targets:
-            for t, icp, micp in zip(target.t_s, target.icp_translation, target.micp_translation):
-                stamp = int(round(t * 1e9))
-                writer.write_json(topics.pipeline_output(target.id, "translation"), {
-                    "t_s": float(t), "icp_m": icp.tolist(), "micp_m": micp.tolist(),
-                    "icp_minus_micp_z_mm": float((icp[2] - micp[2]) * 1e3)}, stamp)
-            for t, y in zip(target.micp.t_s, target.micp.signal_m):
-                writer.write_json(topics.pipeline_output(target.id, "respiration"), {"t_s": float(t), "signal_mm": float(y * 1e3)},
-                                  int(round(t * 1e9)))
-            for t, bpm in target.micp.rate_series:
-                writer.write_json(topics.pipeline_output(target.id, "rate"), {"t_s": t, "rate_bpm": bpm}, int(round(t * 1e9)))
 
 
 def _fmt(value: float | None) -> str:
@@ -77,6 +61,8 @@ def run_analyze(args: argparse.Namespace) -> int:
         raise RigError(f"{path}: no such file or folder")
     config = PipelineConfig(roi=RoiSpec.parse(args.roi), roi_weight=args.roi_weight, signed=not args.eq4_abs,
                             model=args.model, truth_masks=args.truth_masks)
+    if args.outputs:  # before the costly analysis: a refused output path should not waste it
+        check_output(args.outputs, [path], args.force)
     frames, count, skipped = frames_from(path)
     with progress_bar(f"analysing {path.name}", count or 0, enabled=not args.json) as advance:
         result = analyze_frames(frames, config, progress=advance)
@@ -84,7 +70,7 @@ def run_analyze(args: argparse.Namespace) -> int:
     if result.frames == 0:
         raise RigError(f"{path}: no depth frames")
     if args.outputs:
-        write_outputs(result, Path(args.outputs))
+        write_pipeline_outputs(result, Path(args.outputs), source=path, force=args.force)
     if args.json:
         print(json.dumps(result.to_json()))
     else:

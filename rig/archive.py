@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rig.errors import RigError
+from rig.format import PIPELINE_OUTPUTS_SUFFIX
 
 if TYPE_CHECKING:
     from rig.recording import RecordingInfo
@@ -601,6 +602,8 @@ class Archive:
                                                                         "or rig score scores it"))
             folder = self.session_dir(s)
             for path in sorted(folder.glob("*.mcap")) if folder.is_dir() else []:
+                if path.name.endswith(PIPELINE_OUTPUTS_SUFFIX):
+                    continue  # derived from a trial, not a recording
                 if path.relative_to(self.root).as_posix() not in known:
                     problems.append(Problem(f"{s.id}/{path.stem}", path, "uncatalogued",
                                             "a recording in the session folder that the catalog does not list"))

@@ -109,7 +109,9 @@ def _add_analyze(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--eq4-abs", action="store_true", help="use eq. 4's |ICP| − |MICP| instead of the signed difference")
     p.add_argument("--model", default=None, help="another ONNX person-segmentation model")
     p.add_argument("--truth-masks", action="store_true", help="use the simulator's masks instead of segmentation")
-    p.add_argument("--outputs", default=None, help="write masks, translations and y(t) to this .mcap for Foxglove")
+    p.add_argument("--outputs", default=None, metavar="FILE",
+                   help="write translations, y(t) and rates to this .mcap, on the recording's timeline (for Foxglove)")
+    p.add_argument("--force", action="store_true", help="with --outputs: replace an existing file")
 
     def run(args: argparse.Namespace) -> int:
         from rig.analyze_cli import run_analyze

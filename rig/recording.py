@@ -58,7 +58,8 @@ class DepthFrame:
 
     index: int
     stamp_ns: int
-    """Capture time on the host timeline (ns)."""
+    """Capture time on the synchronised host timeline (ns): the message's ``log_time``, which ``rig resync``
+    re-times (the image header keeps the stamp it was recorded with)."""
     depth_m: np.ndarray
     """float32 (H, W) metres; 0 = no return."""
     intrinsics: np.ndarray
@@ -371,10 +372,6 @@ def decoders() -> list[McapDecoderFactory]:
     return [DecoderFactory(), JsonDecoderFactory()]
 
 
-def _stamp_ns(ts: Timestamp) -> int:
-    return ts.seconds * 1_000_000_000 + ts.nanos
-
-
 def _decode_depth(msg: RawImage, unit: float, where: str) -> np.ndarray:
     if msg.encoding != "16UC1":
         raise RigError(f"{where}: depth encoding {msg.encoding!r}, expected '16UC1'")
@@ -426,7 +423,7 @@ def iter_depth_frames(path: str | Path, with_truth: bool = True,
                     raise RigError(f"{where}: no camera calibration before it (topic {topics.CALIBRATION})")
                 extra = pending.pop(message.log_time, {})
                 yield DepthFrame(
-                    index=index, stamp_ns=_stamp_ns(decoded.timestamp), depth_m=_decode_depth(decoded, unit, where),
+                    index=index, stamp_ns=message.log_time, depth_m=_decode_depth(decoded, unit, where),
                     intrinsics=intrinsics, world_from_device=pose, truth=(extra.get("truth") or {}).get("people"),
                     instances=extra.get("instances"),
                 )

@@ -52,6 +52,7 @@ from rig.device_set import DeviceSet, LabDeviceSet
 from rig.errors import RigError
 from rig.format import topics
 from rig.interrupts import OperatorAbort, deferred_interrupts, reason_of, sigterm_as_abort
+from rig.outputs import atomic_output
 from rig.record.motion import ProfileTask
 from rig.record.session import RecordingSession, SessionConfig
 
@@ -344,13 +345,18 @@ class LiveRig:
         return result
 
     def _score(self, trial_id: str, path: Path, conditions: TrialConditions, analyses: Sequence[Analysis]) -> dict[str, Any]:
-        from rig.score import catalog_scores, score_path, score_recording
+        from rig.pipeline_outputs import outputs_path, write_pipeline_outputs
+        from rig.score import catalog_scores, match_respiration, score_matched, score_path
 
         self.console.note(f"{conditions.name}: scoring against the UWB reference … (Ctrl-C leaves it for --resume)")
         try:
-            report = score_recording(path)
+            matched = match_respiration(path)
+            report = score_matched(path, matched)
             data = report.to_json()
-            score_path(path).write_text(json.dumps(data, indent=1))
+            # Both derived from the (never rewritten) recording: a re-score after --resume replaces them.
+            with atomic_output(score_path(path), inputs=[path], force=True) as tmp:
+                tmp.write_text(json.dumps(data, indent=1))
+            write_pipeline_outputs(matched.lidar, outputs_path(path), source=path, radar=matched.radar, force=True)
             scores = catalog_scores(report)
             for analysis in analyses:
                 scores.update(analysis(path, conditions, data))

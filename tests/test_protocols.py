@@ -23,6 +23,7 @@ from rig import cli, recording
 from rig.archive import Archive
 from rig.connect import MissingDevice
 from rig.errors import RigError
+from rig.format import topics
 from rig.profile import builtin_profile
 from rig.run import LiveTrial, RunHooks, run_protocol
 
@@ -215,6 +216,15 @@ def test_finished_trial_is_recorded_catalogued_and_scored(interrupted) -> None:
     assert info.topics["/lidar/depth"] > 100 and info.topics["/uwb/baseband"] > 300 and info.topics["/robot/telemetry"] > 100
     assert path.with_name("speed_0.score.json").exists()
     _assert_scored_sensibly(trial.scores, _scene_rate_bpm(path))
+    # The pipeline outputs, written after scoring, lie on the recording's own timeline.
+    outputs_path = path.with_name("speed_0.pipeline.mcap")
+    counts = recording.read_info(outputs_path).topics
+    assert counts[topics.pipeline_output(0, "translation")] > 100 and counts[topics.uwb_output(0, "respiration")] > 100
+    with path.open("rb") as raw, outputs_path.open("rb") as derived:
+        trial_stats = recording.read_summary(path, raw).statistics
+        output_stats = recording.read_summary(outputs_path, derived).statistics
+    assert trial_stats.message_start_time <= output_stats.message_start_time
+    assert output_stats.message_end_time <= trial_stats.message_end_time
     assert archive.verify(session_id) == []
 
 

@@ -19,6 +19,9 @@ FORMAT_VERSION = "1"
 PROFILE = "lidar-rig"
 """MCAP profile of every file the rig writes."""
 
+PIPELINE_OUTPUTS_SUFFIX = ".pipeline.mcap"
+"""A trial's pipeline outputs (``<trial>.pipeline.mcap`` beside ``<trial>.mcap``): derived, not a recording."""
+
 FRAME_WORLD = "world"
 FRAME_LIDAR = "lidar"
 

@@ -32,6 +32,7 @@ EVENTS = "/rig/events"
 
 _CLOCK_PREFIX = "/clock/"
 _PIPELINE_PREFIX = "/pipeline/target"
+_UWB_OUTPUT_PREFIX = "/pipeline/uwb"
 
 
 def clock(device: str) -> str:
@@ -45,8 +46,13 @@ def clock_device(topic: str) -> str | None:
 
 
 def pipeline_output(target: int, stream: str) -> str:
-    """``/pipeline/target<N>/<stream>`` (``translation``, ``respiration``, ``rate``) of ``rig analyze --outputs``."""
+    """``/pipeline/target<N>/<stream>`` (``translation``, ``respiration``, ``rate``) of pipeline outputs."""
     return f"{_PIPELINE_PREFIX}{target}/{stream}"
+
+
+def uwb_output(reflector: int, stream: str) -> str:
+    """``/pipeline/uwb<N>/<stream>`` (``respiration``, ``rate``): the radar reference as scored, in pipeline outputs."""
+    return f"{_UWB_OUTPUT_PREFIX}{reflector}/{stream}"
 
 
 DEVICE_STAMPED: dict[str, str] = {

@@ -12,14 +12,15 @@ One job per module:
 The names below are the package's public API, used by ``rig run``, ``rig report`` and the protocols.
 """
 
-from rig.score.chain import MatchedRespiration, ScoreReport, analyze_lidar, check_overlap, match_respiration, score_recording
+from rig.score.chain import (MatchedRespiration, ScoreReport, analyze_lidar, check_overlap, match_respiration,
+                             score_matched, score_recording)
 from rig.score.cli import SCORE_SUFFIX, catalog_scores, run_score, score_path
 from rig.score.metrics import (PairScore, ScoreConfig, associate_targets, bland_altman, common_grid, compare_pair,
                                lagged_correlation, lidar_target_position, pearson)
 from rig.score.simulated_uwb import add_simulated_uwb, write_uwb_frames
 from rig.score.streams import UwbStream, depth_log_times_ns, read_uwb_stream
 
-__all__ = ["ScoreConfig", "ScoreReport", "PairScore", "MatchedRespiration", "score_recording", "match_respiration",
+__all__ = ["ScoreConfig", "ScoreReport", "PairScore", "MatchedRespiration", "score_recording", "score_matched", "match_respiration",
            "analyze_lidar", "check_overlap", "write_uwb_frames", "add_simulated_uwb", "read_uwb_stream", "UwbStream",
            "depth_log_times_ns", "associate_targets", "lidar_target_position", "compare_pair", "common_grid",
            "lagged_correlation", "bland_altman", "pearson", "score_path", "catalog_scores", "run_score", "SCORE_SUFFIX"]

@@ -149,7 +149,11 @@ def match_respiration(path: str | Path, config: ScoreConfig = ScoreConfig(),
 
 def score_recording(path: str | Path, config: ScoreConfig = ScoreConfig()) -> ScoreReport:
     """Score one recording's LiDAR respiration against its UWB reference (see the module docstring)."""
-    matched = match_respiration(path, config)
+    return score_matched(path, match_respiration(path, config), config)
+
+
+def score_matched(path: str | Path, matched: MatchedRespiration, config: ScoreConfig = ScoreConfig()) -> ScoreReport:
+    """Step 5 on respiration already matched (a caller that also writes the pipeline outputs keeps ``matched``)."""
     lidar, radar = matched.lidar, matched.radar
     warnings = list(lidar.warnings)
     if len(lidar.targets) != len(radar):
