@@ -19,7 +19,6 @@ pipeline, with raw or CLAHE masks, stays within 5 % of the truth.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 from collections.abc import Iterable
@@ -31,6 +30,7 @@ import cv2
 import numpy as np
 
 from pipeline.segmentation import SegmentationConfig, person_mask, segment_probability, split_instances
+from rig import strict_json
 from rig.errors import RigError
 
 VARIANTS: dict[str, bool] = {"raw": False, "clahe": True}
@@ -398,26 +398,25 @@ def run_segtable_case(case: SegtableCase) -> dict[str, Any]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``rig bench segtable``."""
-    parser.add_argument("--distances", type=float, nargs="+", default=[1, 2, 3, 4], help="metres (default 1 2 3 4)")
+    parser.add_argument("--distances", type=float, nargs="+", default=[1, 2, 3, 4], help="person distances, m (default 1 2 3 4)")
     parser.add_argument("--seeds", type=int, default=2, help="simulated trials per distance (default 2)")
     parser.add_argument("--frames", type=int, default=5, help="frames scored per trial for the mask metrics (default 5)")
     parser.add_argument("--rate-trial-s", type=float, default=30.0,
                         help="length of each trial whose rate is measured, s (default 30; 0 skips the rate column)")
-    parser.add_argument("--fps", type=float, default=10.0, help="frames per second of the rate trials (default 10)")
+    parser.add_argument("--rate", type=float, default=10.0, help="frame rate of the rate trials, Hz (default 10)")
     parser.add_argument("--speed", type=float, default=0.2, help="base speed, m/s (default 0.2)")
     parser.add_argument("--no-color", action="store_true", help="skip the colour-image reference")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
-    parser.add_argument("--json", action="store_true", help="print one JSON object to stdout")
 
 
 def _cases(args: argparse.Namespace) -> list[SegtableCase]:
-    if args.seeds < 1 or args.frames < 1 or args.rate_trial_s < 0 or args.fps <= 0:
-        raise RigError("--seeds and --frames must be ≥ 1, --rate-trial-s ≥ 0 and --fps > 0")
+    if args.seeds < 1 or args.frames < 1 or args.rate_trial_s < 0 or args.rate <= 0:
+        raise RigError("--seeds and --frames must be ≥ 1, --rate-trial-s ≥ 0 and --rate > 0")
     if any(d <= 0 for d in args.distances):
         raise RigError(f"--distances: must be positive metres, got {args.distances}")
     rate = args.rate_trial_s > 0
     return [SegtableCase(distance_m=float(d), seed=1000 * s + int(round(d * 10)), frames=args.frames,
-                         trial_s=args.rate_trial_s if rate else 30.0, fps=args.fps, speed_m_s=args.speed, rate=rate,
+                         trial_s=args.rate_trial_s if rate else 30.0, fps=args.rate, speed_m_s=args.speed, rate=rate,
                          color_reference=not args.no_color)
             for d in args.distances for s in range(args.seeds)]
 
@@ -453,7 +452,7 @@ def bench_segtable(args: argparse.Namespace) -> int:
         "trials": [{"case": res["case"], "rate": res["rate"]} for res in results],
     }
     if args.json:
-        print(json.dumps(report))
+        strict_json.emit(report)
     else:
         _print_report(report)
     return 0

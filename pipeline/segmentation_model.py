@@ -21,6 +21,7 @@ import numpy as np
 import onnxruntime as ort
 from scipy.special import expit, softmax
 
+from rig import strict_json
 from rig.errors import RigError
 
 
@@ -150,12 +151,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: the cached one)")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
     parser.add_argument("--frames", type=int, default=50, help="timed frames per size (default 50)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
 
 
 def bench_segmentation(args: argparse.Namespace) -> int:
     """Milliseconds per frame at the L515's 320×240 depth size and the model's native 256×256."""
-    import json
     import time
 
     if args.frames < 1 or args.threads < 1:
@@ -174,7 +173,7 @@ def bench_segmentation(args: argparse.Namespace) -> int:
         rows.append({"size": f"{width}x{height}", "median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90))})
     result = {"model": str(segmenter.path), "threads": args.threads, "frames": args.frames, "results": rows}
     if args.json:
-        print(json.dumps(result))
+        strict_json.emit(result)
         return 0
     from rich.console import Console
     from rich.table import Table

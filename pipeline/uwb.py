@@ -20,13 +20,13 @@ Displacement is positive toward the radar.
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from pipeline import respiration
 
+from rig import strict_json
 from rig.errors import RigError
 
 SPEED_OF_LIGHT_M_S = 299_792_458.0
@@ -229,9 +229,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="radar-to-chest distances (m)")
     parser.add_argument("--rates", type=float, nargs="+", default=[8.0, 15.0, 24.0], help="mean breathing rates (bpm)")
     parser.add_argument("--seeds", type=int, default=2, help="seeds per distance and rate")
-    parser.add_argument("--duration", type=float, default=60.0, help="simulated seconds per trial")
-    parser.add_argument("--fps", type=int, default=17, help="requested X4 frame rate (1–34)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--duration", type=float, default=60.0, help="simulated time per trial, s (default 60)")
+    parser.add_argument("--rate", type=int, default=17, help="requested X4 frame rate, Hz (1–34)")
 
 
 add_bench_uwb_arguments = add_arguments
@@ -276,7 +275,7 @@ def simulate_trial(distance_m: float, rate_bpm: float, seed: int, duration_s: fl
 def bench_uwb(args: argparse.Namespace) -> int:
     """``rig bench uwb``: rate error against the scene's truth over radar distances."""
     trials = [
-        simulate_trial(d, r, s, args.duration, args.fps)
+        simulate_trial(d, r, s, args.duration, args.rate)
         for d in args.distances
         for r in args.rates
         for s in range(args.seeds)
@@ -299,14 +298,14 @@ def bench_uwb(args: argparse.Namespace) -> int:
         "bench": "uwb",
         "method": "emulator synthesis (drivers.x4m05.emulator.synthesize_frames), no pty",
         "duration_s": args.duration,
-        "fps_requested": args.fps,
+        "fps_requested": args.rate,
         "rates_bpm": args.rates,
         "seeds": args.seeds,
         "rows": rows,
         "trials": [asdict(t) | {"error_bpm": t.error_bpm} for t in trials],
     }
     if args.json:
-        print(json.dumps(report))
+        strict_json.emit(report)
         return 0
     _print_table(report)
     return 0

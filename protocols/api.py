@@ -218,7 +218,7 @@ def _parse_value(key: str, text: str, kind: Any) -> Any:
 
 
 def parse_overrides(pairs: Sequence[str]) -> dict[str, str]:
-    """``["trial_s=20", "speeds_cm_s=0,20"]`` → ``{"trial_s": "20", …}``."""
+    """``["trial_s=20", "speeds_m_s=0,0.2"]`` → ``{"trial_s": "20", …}``."""
     out: dict[str, str] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
@@ -298,6 +298,8 @@ class PlannedTrial:
     conditions: TrialConditions
     setup: str | None
     duration_s: float = 0.0
+    """Recorded time: the countdown (recorded too, the base still) and the trial itself."""
+    countdown_s: float = 0.0
     motions: list[BackAndForthProfile] = field(default_factory=list)
     marks: list[str] = field(default_factory=list)
     skipped: bool = False
@@ -363,6 +365,7 @@ class PlanningRig:
     def countdown(self, seconds: int) -> None:
         if self._current is not None:
             self._current.duration_s += seconds
+            self._current.countdown_s += seconds
 
 
 def check_plan(trials: Sequence[PlannedTrial], limits: Limits) -> list[Check]:

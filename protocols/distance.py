@@ -12,11 +12,11 @@ DESCRIPTION = "distances 1–5 m in 1 m steps at 20 cm/s, 1 min each (paper III.
 @dataclass
 class DistanceParams(CommonParams):
     distances_m: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
-    speed_cm_s: float = 20.0
+    speed_m_s: float = 0.20
 
 
 def run(rig: RigAPI, p: DistanceParams) -> None:
     who = rig.participants[0]
     for d in p.distances_m:
-        standard_trial(rig, f"distance_{d:g}m", [Person(who, d)], p.speed_cm_s / 100, p.span_m, p.trial_s,
+        standard_trial(rig, f"distance_{d:g}m", [Person(who, d)], p.speed_m_s, p.span_m, p.trial_s,
                        p.countdown_s, setup=f"seat {who} at {d:g} m facing the LiDAR, press Enter")

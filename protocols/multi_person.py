@@ -13,7 +13,7 @@ PARTICIPANTS = 2
 @dataclass
 class MultiPersonParams(CommonParams):
     distance_m: float = 2.5
-    speed_cm_s: float = 20.0
+    speed_m_s: float = 0.20
     spacing_m: float = 0.9
     """Between the two chairs, side to side."""
     sideways_yaw_deg: float = 90.0
@@ -26,4 +26,4 @@ def run(rig: RigAPI, p: MultiPersonParams) -> None:
               Person(second, p.distance_m, lateral_m=p.spacing_m / 2)]
     setup = (f"seat {first} sideways on the left and {second} facing the LiDAR on the right, "
              f"both at {p.distance_m:g} m, {p.spacing_m:g} m apart; press Enter")
-    standard_trial(rig, "multi_person", people, p.speed_cm_s / 100, p.span_m, p.trial_s, p.countdown_s, setup)
+    standard_trial(rig, "multi_person", people, p.speed_m_s, p.span_m, p.trial_s, p.countdown_s, setup)

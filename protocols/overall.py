@@ -13,10 +13,10 @@ DESCRIPTION = "five minutes at 20 cm/s and 2 m (paper III.B; one session per par
 class OverallParams(CommonParams):
     trial_s: float = 300.0
     distance_m: float = 2.0
-    speed_cm_s: float = 20.0
+    speed_m_s: float = 0.20
 
 
 def run(rig: RigAPI, p: OverallParams) -> None:
     who = rig.participants[0]
-    standard_trial(rig, "overall", [Person(who, p.distance_m)], p.speed_cm_s / 100, p.span_m, p.trial_s,
+    standard_trial(rig, "overall", [Person(who, p.distance_m)], p.speed_m_s, p.span_m, p.trial_s,
                    p.countdown_s, setup=f"seat {who} at {p.distance_m:g} m facing the LiDAR, press Enter")

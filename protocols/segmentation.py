@@ -29,7 +29,7 @@ REL_ERROR_LIMIT_PCT = 5.0
 @dataclass
 class SegmentationParams(CommonParams):
     distances_m: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0)
-    speed_cm_s: float = 20.0
+    speed_m_s: float = 0.20
     """The paper's typical condition; 0 records the person still."""
     eval_frames: int = 10
     """Frames, spread evenly over the trial, on which the masks are compared."""
@@ -48,7 +48,7 @@ def run(rig: RigAPI, p: SegmentationParams) -> None:
     who = rig.participants[0]
     analyses = [lambda path, conditions, report: evaluate_trial(path, conditions, report, p.eval_frames)]
     for d in p.distances_m:
-        standard_trial(rig, f"segmentation_{d:g}m", [Person(who, d)], p.speed_cm_s / 100, p.span_m, p.trial_s,
+        standard_trial(rig, f"segmentation_{d:g}m", [Person(who, d)], p.speed_m_s, p.span_m, p.trial_s,
                        p.countdown_s, setup=f"seat {who} at {d:g} m facing the LiDAR, press Enter",
                        color=True, analyses=analyses)
 

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.analyze import AnalysisResult, PipelineConfig, analyze_frames, frames_from
 from pipeline.roi import RoiSpec
+from rig import strict_json
 from rig import recording
 from rig.errors import RigError
 from rig.outputs import check_output
@@ -35,6 +35,8 @@ def print_summary(path: Path, result: AnalysisResult, truth: list[float] | None)
     from rich.table import Table
 
     console = Console()
+    if not console.is_terminal:  # piped: 80 columns would cut the headers; a terminal wraps them itself
+        console = Console(width=160)
     table = Table(title=f"{path.name}: {result.frames} frames, {result.duration_s:.1f} s")
     for col in ("target", "bbox (px)", "rate bpm (MICP)", "spectral", "eq.4 |·|", "ICP only", "direct RoI",
                 "frames", "re-seeds"):
@@ -72,7 +74,7 @@ def run_analyze(args: argparse.Namespace) -> int:
     if args.outputs:
         write_pipeline_outputs(result, Path(args.outputs), source=path, force=args.force)
     if args.json:
-        print(json.dumps(result.to_json()))
+        strict_json.emit(result.to_json())
     else:
         print_summary(path, result, _truth_rates(path))
         if args.outputs:

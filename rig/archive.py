@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from rig import strict_json
 from rig.errors import RigError
 from rig.format import PIPELINE_OUTPUTS_SUFFIX
 
@@ -121,8 +122,24 @@ def _describe_holder(text: str) -> str:
         return "another process"
 
 
-def default_root() -> Path:
-    return Path(os.environ.get(ENV_ROOT) or "recordings")
+def default_root(profile_root: Path | None = None) -> Path:
+    """Where the archive is when no ``--root`` is given: $RIG_RECORDINGS, else the rig profile's
+    ``[archive] root``, else ./recordings."""
+    if os.environ.get(ENV_ROOT):
+        return Path(os.environ[ENV_ROOT])
+    return profile_root if profile_root is not None else Path("recordings")
+
+
+def archive_root(root: str | Path | None, rig: str | Path | None = None) -> Path:
+    """The archive a command works on: ``--root``, else :func:`default_root` with the profile that
+    ``--rig`` (or the usual places, :func:`rig.profile.find_profile`) names. Every command resolves it so."""
+    if root is not None:
+        return Path(root)
+    if os.environ.get(ENV_ROOT):
+        return Path(os.environ[ENV_ROOT])
+    from rig.profile import find_profile
+
+    return default_root(find_profile(rig).archive_root())
 
 
 def sha256_of(path: Path) -> str:
@@ -212,6 +229,9 @@ class Problem:
 
     def line(self) -> str:
         return f"{self.kind}: {self.path} (trial {self.trial_id}): {self.detail}"
+
+    def to_json(self) -> dict[str, str]:
+        return {"trial": self.trial_id, "path": str(self.path), "kind": self.kind, "detail": self.detail}
 
 
 def _now() -> str:
@@ -387,7 +407,10 @@ class Archive:
     def session(self, session_id: str) -> Session:
         row = self.db.execute("SELECT * FROM sessions WHERE id = ?", (session_id,)).fetchone()
         if row is None:
-            raise RigError(f"session {session_id!r} is not in the catalog {self.catalog_path}")
+            near = [r["id"] for r in self.db.execute("SELECT id FROM sessions ORDER BY id DESC LIMIT 3")]
+            hint = (f"; the latest here: {', '.join(near)}" if near else "; this archive has no sessions") + \
+                   f" (rig sessions list --root {self.root}; another archive: --root DIR)"
+            raise RigError(f"session {session_id!r} is not in the catalog {self.catalog_path}{hint}")
         return Session(row["id"], row["date"], row["participant"], row["protocol"], json.loads(row["conditions"]),
                        json.loads(row["devices"]), row["notes"], row["created_at"])
 
@@ -659,51 +682,49 @@ class Archive:
 # -- CLI: rig sessions … ---------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options and sub-commands of ``rig sessions``."""
-    root_help = f"archive root (default: ${ENV_ROOT} or ./recordings)"
-    parser.add_argument("--root", default=None, help=root_help)
-    shared = argparse.ArgumentParser(add_help=False)  # --root also after the sub-command, as everywhere else
-    shared.add_argument("--root", default=argparse.SUPPRESS, help=root_help)
+    from rig.cli import command as shared_command  # the shared --root/--rig/--json, as on every command
+
     sub = parser.add_subparsers(dest="sessions_cmd", required=True)
 
     def command(name: str, **kwargs: Any) -> argparse.ArgumentParser:
-        return sub.add_parser(name, parents=[shared], **kwargs)
+        return shared_command(sub, name, **kwargs)
 
     ls = command("list", help="sessions, filtered")
-    ls.add_argument("--participant")
-    ls.add_argument("--protocol")
+    ls.add_argument("--participant", help="only this participant's sessions (a pseudonym)")
+    ls.add_argument("--protocol", help="only sessions of this protocol (speed, distance, …)")
     ls.add_argument("--condition", action="append", metavar="KEY=VALUE",
-                    help="session or trial condition (repeatable; all must match)")
-    ls.add_argument("--json", action="store_true")
+                    help="session or trial condition, SI units (e.g. speed_m_s=0.1; repeatable; all must match)")
     show = command("show", help="one session with its trials")
-    show.add_argument("session")
-    show.add_argument("--json", action="store_true")
+    show.add_argument("session", help="a session id (rig sessions list shows them)")
     verify = command("verify", help="re-read every file and its sha256; non-zero exit on any problem")
-    verify.add_argument("session", nargs="?")
+    verify.add_argument("session", nargs="?", help="a session id (default: every session)")
     export = command("export", help="a session's files and a JSON manifest into a folder or .zip")
-    export.add_argument("session")
+    export.add_argument("session", help="a session id")
     export.add_argument("-o", "--output", required=True, help="a folder, or FILE.zip")
     export.add_argument("--force", action="store_true", help="replace an existing export of this session")
     create = command("create", help="start a session")
     create.add_argument("--participant", required=True, help="pseudonym, e.g. P07")
-    create.add_argument("--protocol", required=True)
-    create.add_argument("--condition", action="append", metavar="KEY=VALUE")
+    create.add_argument("--protocol", required=True, help="the protocol's name (speed, distance, …, or your own)")
+    create.add_argument("--condition", action="append", metavar="KEY=VALUE",
+                        help="a session condition, SI units (e.g. distance_m=2; repeatable)")
     create.add_argument("--device", action="append", default=[], help="device used (repeatable)")
-    create.add_argument("--notes", default="")
+    create.add_argument("--notes", default="", help="free text (no participant names)")
     add = command("add", help="add a recording to a session (copied into the archive)")
-    add.add_argument("session")
-    add.add_argument("file")
+    add.add_argument("session", help="a session id")
+    add.add_argument("file", help="an .mcap recording")
     add.add_argument("--name", help="trial name (default: the file's stem)")
-    add.add_argument("--status", default="complete", choices=[s for s in STATUSES if s != "recording"])
+    add.add_argument("--status", default="complete", choices=[s for s in STATUSES if s != "recording"],
+                     help="the trial's status in the catalog (default complete)")
     add.add_argument("--move", action="store_true", help="move instead of copy")
 
 
 def run_sessions(args: argparse.Namespace) -> int:
-    with Archive(args.root, create=args.sessions_cmd in ("create", "add")) as archive:
+    with Archive(archive_root(args.root, args.rig), create=args.sessions_cmd in ("create", "add")) as archive:
         command = args.sessions_cmd
         if command == "list":
             found = archive.sessions(args.participant, args.protocol, parse_conditions(args.condition))
             if args.json:
-                print(json.dumps([s.to_json() | {"trials": len(archive.trials(s.id))} for s in found]))
+                strict_json.emit([s.to_json() | {"trials": len(archive.trials(s.id))} for s in found])
             else:
                 for s in found:
                     trials = archive.trials(s.id)
@@ -713,7 +734,7 @@ def run_sessions(args: argparse.Namespace) -> int:
         if command == "show":
             session, trials = archive.session(args.session), archive.trials(args.session)
             if args.json:
-                print(json.dumps(session.to_json() | {"trials": [t.to_json() for t in trials]}))
+                strict_json.emit(session.to_json() | {"trials": [t.to_json() for t in trials]})
                 return 0
             print(f"{session.id}: participant {session.participant}, protocol {session.protocol}, {session.date}, "
                   f"devices {', '.join(session.devices) or '–'}, conditions {json.dumps(session.conditions)}")
@@ -729,17 +750,26 @@ def run_sessions(args: argparse.Namespace) -> int:
                 print(problem.line())
             checked = len(archive.trials(args.session))
             print(f"{checked} trial(s) checked, {len(problems)} problem(s)")
+            if args.json:
+                strict_json.emit({"checked": checked, "problems": [p.to_json() for p in problems]})
             return 1 if problems else 0
         if command == "export":
-            print(f"wrote {archive.export(args.session, args.output, force=args.force)}")
+            written = archive.export(args.session, args.output, force=args.force)
+            print(f"wrote {written}")
+            if args.json:
+                strict_json.emit({"session": args.session, "output": str(written)})
             return 0
         if command == "create":
             session = archive.create_session(args.participant, args.protocol, parse_conditions(args.condition),
                                              args.device, args.notes)
             print(session.id)
+            if args.json:
+                strict_json.emit(session.to_json())
             return 0
         if command == "add":
             trial = archive.add_trial(args.session, args.file, args.name, args.status, args.move)
             print(f"{trial.id} → {archive.trial_path(trial)}")
+            if args.json:
+                strict_json.emit(trial.to_json())
             return 0
     raise RigError(f"rig sessions {command}: unknown command")

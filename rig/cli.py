@@ -17,20 +17,43 @@ from rig.errors import RigError
 Handler = Callable[[argparse.Namespace], int | None]
 
 
-def add_rig_option(p: argparse.ArgumentParser) -> None:
-    """``--rig FILE``: the rig profile (else $RIG_PROFILE, ./rig.toml, the user config; ``builtin:sim``)."""
-    p.add_argument("--rig", default=None, metavar="FILE",
-                   help="rig profile (TOML; default: $RIG_PROFILE, ./rig.toml, ~/.config/lidar-rig/rig.toml; "
-                        "builtin:sim is the simulated rig's)")
+SHARED_HELP = {
+    "--root": "archive root, a folder (default: $RIG_RECORDINGS, else the rig profile's [archive] root, else ./recordings)",
+    "--rig": "rig profile, a TOML file (default: $RIG_PROFILE, ./rig.toml, ~/.config/lidar-rig/rig.toml; "
+             "builtin:sim is the simulated rig's)",
+    "--json": "print one strict JSON object to stdout (everything else goes to stderr)",
+}
+
+
+def _shared(defaults: bool) -> argparse.ArgumentParser:
+    """``--root``, ``--rig`` and ``--json``: accepted by every command, before or after its name.
+
+    The top-level parser holds the defaults; each sub-command's copy leaves them alone unless given
+    (``SUPPRESS``), so ``rig --root R sessions list`` and ``rig sessions list --root R`` are one command.
+    """
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--root", default=None if defaults else argparse.SUPPRESS, metavar="DIR", help=SHARED_HELP["--root"])
+    p.add_argument("--rig", default=None if defaults else argparse.SUPPRESS, metavar="FILE", help=SHARED_HELP["--rig"])
+    p.add_argument("--json", action="store_true", default=False if defaults else argparse.SUPPRESS,
+                   help=SHARED_HELP["--json"])
+    return p
+
+
+SHARED = _shared(defaults=False)
+
+
+def command(sub: argparse._SubParsersAction, name: str, **kwargs) -> argparse.ArgumentParser:
+    """A sub-command parser carrying the shared options."""
+    return sub.add_parser(name, parents=[SHARED], **kwargs)
 
 
 def _add_models(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("models", help="build, locate or verify the person-segmentation model")
+    p = command(sub, "models", help="build, locate or verify the person-segmentation model")
     msub = p.add_subparsers(dest="models_cmd", required=True)
-    b = msub.add_parser("build", help="download MediaPipe selfie segmentation and convert it to ONNX (cached)")
+    b = command(msub, "build", help="download MediaPipe selfie segmentation and convert it to ONNX (cached)")
     b.add_argument("--force", action="store_true", help="rebuild even if a verified cached model exists")
-    msub.add_parser("path", help="print the cached ONNX model's path")
-    msub.add_parser("check", help="verify the cached model's sha256 and run it once")
+    command(msub, "path", help="print the cached ONNX model's path")
+    command(msub, "check", help="verify the cached model's sha256 and run it once")
 
     def run(args: argparse.Namespace) -> int:
         from pipeline.models import registry
@@ -41,10 +64,10 @@ def _add_models(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_import(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("import", help="convert a recording from another tool into the rig's MCAP format")
+    p = command(sub, "import", help="convert a recording from another tool into the rig's MCAP format")
     # One sub-subparser per source format: add a parser to `isub` with its own lazy handler.
     isub = p.add_subparsers(dest="import_kind", required=True)
-    r = isub.add_parser("realsense", help="a RealSense .bag (realsense-viewer recording) -> MCAP")
+    r = command(isub, "realsense", help="a RealSense .bag (realsense-viewer recording) -> MCAP")
     r.add_argument("file", help="the .bag file")
     r.add_argument("-o", "--output", help="the .mcap to write (default: FILE with .mcap suffix)")
     r.add_argument("--force", action="store_true", help="replace an existing output file")
@@ -56,7 +79,7 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
 
     r.set_defaults(func=run)
 
-    s = isub.add_parser("strayscanner", help="a Stray Scanner (iPhone LiDAR) capture folder -> MCAP")
+    s = command(isub, "strayscanner", help="a Stray Scanner (iPhone LiDAR) capture folder -> MCAP")
     s.add_argument("folder", help="the capture folder (depth/, confidence/, camera_matrix.csv, odometry.csv)")
     s.add_argument("-o", "--output", help="the .mcap to write (default: FOLDER.mcap beside the folder)")
     s.add_argument("--min-confidence", type=int, default=1, choices=(0, 1, 2),
@@ -72,14 +95,14 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=run_strayscanner)
 
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("simulate", help="record a simulated trial (scene → depth frames + truth) to MCAP")
+    p = command(sub, "simulate", help="record a simulated trial (scene → depth frames + truth) to MCAP")
     p.add_argument("--speed", type=float, default=0.2, help="base speed, m/s (back and forth along the optical axis)")
     p.add_argument("--distance", type=float, default=2.0, help="device-to-person distance at the nominal position, m")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds")
-    p.add_argument("--rate", type=float, default=15.0, help="frames per second recorded (the L515 runs at 30)")
-    p.add_argument("--people", type=int, default=1)
+    p.add_argument("--duration", type=float, default=60.0, help="trial length, s (default 60)")
+    p.add_argument("--rate", type=float, default=15.0, help="frame rate recorded, Hz (default 15; the L515 runs at 30)")
+    p.add_argument("--people", type=int, default=1, help="people seated side by side (default 1)")
     p.add_argument("--sensor", default="l515", help="l515 or iphone13promax")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1, help="scene seed (default 1)")
     p.add_argument("--span", type=float, default=0.5, help="travel of the back-and-forth motion, m")
     p.add_argument("--breathing-rate", type=float, default=None, help="bpm (default: drawn from the seed)")
     p.add_argument("-o", "--output", required=True, help="the .mcap to write")
@@ -95,15 +118,18 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                                span_m=args.span, rate_bpm=args.breathing_rate)
         out = simulate_to_mcap(trial, Path(args.output), force=args.force)
         print(f"wrote {out}")
+        if args.json:
+            from rig import strict_json
+
+            strict_json.emit({"output": str(out)})
         return 0
 
     p.set_defaults(func=run)
 
 
 def _add_analyze(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("analyze", help="respiration of every person in a recording (MCAP or Stray Scanner folder)")
+    p = command(sub, "analyze", help="respiration of every person in a recording (MCAP or Stray Scanner folder)")
     p.add_argument("path", help="an .mcap recording or a Stray Scanner capture folder")
-    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
     p.add_argument("--roi", default="auto", help="auto | u0,v0,u1,v1 (pixels, first frame) | a mask image")
     p.add_argument("--roi-weight", type=float, default=0.2, help="MICP weight of RoI points")
     p.add_argument("--eq4-abs", action="store_true", help="use eq. 4's |ICP| − |MICP| instead of the signed difference")
@@ -121,41 +147,44 @@ def _add_analyze(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _add_lazy_commands(p: argparse.ArgumentParser, command: str, table: dict,
-                       extra: Callable[[argparse.ArgumentParser], None] | None = None) -> None:
+def _add_lazy_commands(p: argparse.ArgumentParser, name: str, table: dict) -> None:
     """One sub-command per row of a lazy table (rig/lazy_commands.py): each declares its own options in
     the module it runs, and importing those is slow, so only the one on this command line is loaded."""
-    sub = p.add_subparsers(dest=f"{command}_name", required=True)
-    wanted = _ARGV[1] if len(_ARGV) > 1 and _ARGV[0] == command else None
-    for name, (help_text, _module, add_arguments, runner) in table.items():
-        c = sub.add_parser(name, help=help_text)
-        if name == wanted:
+    sub = p.add_subparsers(dest=f"{name}_name", required=True)
+    wanted = _ARGV[1] if len(_ARGV) > 1 and _ARGV[0] == name else None
+    for row, (help_text, _module, add_arguments, runner) in table.items():
+        c = command(sub, row, help=help_text)
+        if row == wanted:
             add_arguments(c)
-            if extra is not None:
-                extra(c)
         c.set_defaults(func=runner)
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     from rig.bench import BENCHMARKS
 
-    p = sub.add_parser("bench", help="benchmarks: accuracy and speed targets, printed as tables (--json)")
+    p = command(sub, "bench", help="benchmarks: accuracy and speed targets, printed as tables (--json)")
     _add_lazy_commands(p, "bench", BENCHMARKS)
 
 
 def _add_check(sub: argparse._SubParsersAction) -> None:
     from rig.check import CHECKS
 
-    p = sub.add_parser("check", help="firmware conformance: run a device's PROTOCOL.md contract against it (pass/fail table)")
-    _add_lazy_commands(p, "check", CHECKS, extra=add_rig_option)
+    p = command(sub, "check", help="firmware conformance: run a device's PROTOCOL.md contract against it (pass/fail table)")
+    _add_lazy_commands(p, "check", CHECKS)
+
+
+DEMO_ROOT = "recordings/demo"
+"""The demo's archive unless --root names another: kept apart from the lab's ./recordings."""
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="the speed protocol on the simulated rig: record, analyse, score, report")
-    p.add_argument("--output-dir", default="recordings/demo", help="the demo's archive (recordings, catalog, report)")
-    p.add_argument("--trial-s", type=float, default=22.0, help="seconds per trial (≥ 22 to be scored)")
-    p.add_argument("--speeds", type=float, nargs="+", default=[0, 5, 10, 15, 20], help="base speeds, cm/s")
+    p = command(sub, "demo", help="the speed protocol on the simulated rig: record, analyse, score, report "
+                                  f"(archive: --root, default {DEMO_ROOT})")
+    p.add_argument("--trial-s", type=float, default=22.0, help="seconds per trial, s (≥ 22 to be scored)")
+    p.add_argument("--speeds", type=float, nargs="+", default=[0.0, 0.05, 0.10, 0.15, 0.20],
+                   help="base speeds, m/s (default the paper's 0–0.20)")
     p.add_argument("--participant", default="P01", help="the simulated participant's pseudonym")
+    p.set_defaults(demo_root=DEMO_ROOT)
 
     def run(args: argparse.Namespace) -> int:
         from rig.demo import run_demo
@@ -166,17 +195,15 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_devices(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("devices", help="list and probe attached L515s, X4M05 radars and robot bases (--sim: the simulators)")
+    p = command(sub, "devices", help="list and probe attached L515s, X4M05 radars and robot bases (--sim: the simulators)")
     p.add_argument("--sim", action="store_true",
                    help="start the simulated L515, X4M05 and robot base (one scene) and probe those instead")
-    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
     p.add_argument("--timeout", type=float, default=5.0, help="each probe's timeout, s (default 5)")
     p.add_argument("--scan-timeout", type=float, default=None,
                    help="BLE scan duration, s (default 3; 1 with --sim, whose base advertises every 20 ms)")
     p.add_argument("--write-profile", metavar="FILE", default=None,
                    help="write a commented rig profile naming the devices found (and a fresh pairing key)")
     p.add_argument("--force", action="store_true", help="with --write-profile: replace an existing file")
-    add_rig_option(p)
 
     def run(args: argparse.Namespace) -> int:
         from rig.devices import cli_devices
@@ -187,7 +214,7 @@ def _add_devices(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_sessions(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sessions", help="the session archive: list, show, verify, export (and create, add)")
+    p = command(sub, "sessions", help="the session archive: list, show, verify, export (and create, add)")
 
     from rig.archive import add_arguments
 
@@ -202,26 +229,26 @@ def _add_sessions(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_score(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("score", help="LiDAR respiration against the UWB reference (a recording or a session)")
+    p = command(sub, "score", help="LiDAR respiration against the UWB reference (a recording or a session)")
     p.add_argument("target", help="an .mcap recording, or a session id in the archive (scores every trial)")
-    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
-    p.add_argument("--root", default=None, help="archive root (default: $RIG_RECORDINGS or ./recordings)")
     p.add_argument("--truth-masks", action="store_true", help="use the simulator's masks instead of segmentation")
     p.add_argument("--window", type=float, default=None, help="rate window, s (default 20)")
     p.add_argument("--hop", type=float, default=None, help="rate window hop, s (default 2)")
 
     def run(args: argparse.Namespace) -> int:
+        from rig.archive import archive_root
         from rig.score import run_score
 
+        args.root = archive_root(args.root, args.rig)
         return run_score(args)
 
     p.set_defaults(func=run)
 
 
 def _add_record(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("record", help="record a trial: every device stream into one crash-safe MCAP (lab or --sim)")
+    p = command(sub, "record", help="record a trial: every device stream into one crash-safe MCAP (lab or --sim)")
     p.add_argument("--sim", action="store_true", help="the three simulators on one scene (L515, X4M05, robot base)")
-    p.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    p.add_argument("--duration", type=float, default=None, help="recording time, s (default: until Ctrl-C)")
     p.add_argument("-o", "--output", default=None,
                    help="the .mcap to write (default: recordings/lab-<time>.mcap, or sim-<time>.mcap with --sim)")
     p.add_argument("--distance", type=float, default=2.0,
@@ -231,7 +258,6 @@ def _add_record(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--color", action="store_true", help="also record the L515 colour camera on /lidar/color")
     p.add_argument("--participant", default="S01", help="participant pseudonym for the trial metadata")
     p.add_argument("--seed", type=int, default=1, help="scene seed (simulation only)")
-    add_rig_option(p)
 
     def run(args: argparse.Namespace) -> int:
         from rig.record.free_running import cli_record
@@ -242,9 +268,8 @@ def _add_record(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_inspect(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("inspect", help="summarise a recording: topics, counts, rates, gaps, drops, clock sync, metadata")
+    p = command(sub, "inspect", help="summarise a recording: topics, counts, rates, gaps, drops, clock sync, metadata")
     p.add_argument("file", help="an .mcap recording")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
 
     def run(args: argparse.Namespace) -> int:
         from rig.record.recover import cli_inspect
@@ -255,7 +280,7 @@ def _add_inspect(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_recover(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("recover", help="turn a killed recorder's MCAP (no summary) into a valid file")
+    p = command(sub, "recover", help="turn a killed recorder's MCAP (no summary) into a valid file")
     p.add_argument("file", help="the damaged .mcap")
     p.add_argument("-o", "--output", default=None, help="where to write (default: FILE.recovered.mcap)")
     p.add_argument("--force", action="store_true", help="replace an existing output file")
@@ -269,7 +294,7 @@ def _add_recover(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_resync(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("resync", help="re-map device timestamps of a recording with clocks refitted over the whole trial")
+    p = command(sub, "resync", help="re-map device timestamps of a recording with clocks refitted over the whole trial")
     p.add_argument("file", help="a recording made by `rig record` (it carries /clock/<device> samples)")
     p.add_argument("-o", "--output", default=None, help="where to write (default: FILE.resynced.mcap)")
     p.add_argument("--force", action="store_true", help="replace an existing output file")
@@ -283,9 +308,8 @@ def _add_resync(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_report(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("report", help="a session's figures and tables (the paper's Fig. 6–8, 10–12, Table I) as PNGs and one HTML page")
+    p = command(sub, "report", help="a session's figures and tables (the paper's Fig. 6–8, 10–12, Table I) as PNGs and one HTML page")
     p.add_argument("session", help="a session id in the archive")
-    p.add_argument("--root", default=None, help="archive root (default: $RIG_RECORDINGS or ./recordings)")
     p.add_argument("-o", "--output", default=None, help="report folder (default: <session folder>/report)")
     p.add_argument("--truth-masks", action="store_true", help="use the simulator's masks instead of segmentation")
     p.add_argument("--window", type=float, default=None, help="rate window, s (default 20, as rig score)")
@@ -293,8 +317,10 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--refresh", action="store_true", help="recompute the cached series instead of reusing them")
 
     def run(args: argparse.Namespace) -> int:
+        from rig.archive import archive_root
         from rig.report import run_report
 
+        args.root = archive_root(args.root, args.rig)
         return run_report(args)
 
     p.set_defaults(func=run)
@@ -303,19 +329,16 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
 def _add_run(sub: argparse._SubParsersAction) -> None:
     from protocols import PROTOCOLS  # light: dataclasses and scripts only
 
-    p = sub.add_parser("run", help="run a trial protocol (plan, limit checks, prompts, record, score, catalog)")
+    p = command(sub, "run", help="run a trial protocol (plan, limit checks, prompts, record, score, catalog)")
     p.add_argument("protocol", choices=list(PROTOCOLS), help="; ".join(f"{k}: {v.description}" for k, v in PROTOCOLS.items()))
     p.add_argument("--participant", action="append", required=True,
                    help="pseudonym, e.g. P07 (repeat for protocols that seat two)")
     p.add_argument("--sim", action="store_true", help="the simulated rig, its scene set from each trial's conditions")
-    add_rig_option(p)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a protocol parameter, e.g. --set trial_s=20 --set speeds_cm_s=0,20")
+                   help="override a protocol parameter, e.g. --set trial_s=20 --set speeds_m_s=0,0.2")
     p.add_argument("--dry-run", action="store_true", help="print the plan and every limit it checks; move nothing")
     p.add_argument("--yes", action="store_true", help="answer operator prompts automatically")
     p.add_argument("--resume", metavar="SESSION", help="continue an interrupted session; finished trials are skipped")
-    p.add_argument("--root", default=None, help="archive root (default: $RIG_RECORDINGS or ./recordings)")
-    p.add_argument("--json", action="store_true", help="also print the session result as one JSON object")
 
     def run(args: argparse.Namespace) -> int:
         from rig.run_cli import cli_run
@@ -347,20 +370,44 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
 
 _ARGV: list[str] = []
 
+EXIT_CODES = """exit codes (every command):
+  0    done; for rig run, rig demo and rig record: every trial complete and within the quality limits
+  1    done, but something failed or a trial is degraded (rig sessions verify: problems found;
+       rig devices: a device missing or not answering; rig check: a clause failed); also an internal error
+  2    usage or input error: one line names the file, field or frame (nothing was changed)
+  130  interrupted (Ctrl-C or SIGTERM); what was recorded is kept and catalogued"""
+
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; ``argv`` (default: sys.argv) decides which benchmark's options are loaded."""
     global _ARGV
     _ARGV = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")][:2]
     parser = argparse.ArgumentParser(
-        prog="rig",
+        prog="rig", parents=[_shared(defaults=True)],
         description="lidar-rig: contactless respiration sensing with a moving LiDAR (ICP/MICP).",
+        epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in COMMANDS:
         add(sub)
     return parser
+
+
+def _run(args: argparse.Namespace, argv: list[str] | None) -> tuple[int, str | None]:
+    """The command's exit code and, when it failed, the one line that says why (printed to stderr)."""
+    try:
+        return int(args.func(args) or 0), None
+    except RigError as exc:
+        return 2, f"rig: error: {exc}"
+    except KeyboardInterrupt:
+        return 130, "rig: interrupted"
+    except Exception as exc:  # noqa: BLE001 - the one guard: a bug is one line and a log file, never a traceback
+        from rig.crash_log import one_line, write_crash_log
+
+        log = write_crash_log(exc, sys.argv[1:] if argv is None else list(argv))
+        where = f"; the traceback is in {log}" if log is not None else "; no folder was writable for the traceback"
+        return 1, f"rig: internal error: {one_line(exc)}{where}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -370,21 +417,21 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    try:
-        return int(args.func(args) or 0)
-    except RigError as exc:
-        print(f"rig: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("rig: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # noqa: BLE001 - the one guard: a bug is one line and a log file, never a traceback
-        from rig.crash_log import one_line, write_crash_log
+    if not args.json:
+        code, line = _run(args, argv)
+        if line:
+            print(line, file=sys.stderr)
+        return code
+    from rig import strict_json
 
-        log = write_crash_log(exc, sys.argv[1:] if argv is None else list(argv))
-        where = f"; the traceback is in {log}" if log is not None else "; no folder was writable for the traceback"
-        print(f"rig: internal error: {one_line(exc)}{where}", file=sys.stderr)
-        return 1
+    with strict_json.json_output() as out:  # stdout: exactly one JSON object, whatever happens
+        code, line = _run(args, argv)
+        if line:
+            print(line, file=sys.stderr)
+        if not out.emitted:
+            strict_json.emit({"command": args.command, "exit_code": code,
+                              "error": line.removeprefix("rig: ").removeprefix("error: ") if line else None})
+    return code
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ lifecycle (:mod:`rig.run`) calls it and never prints itself.
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -55,15 +56,29 @@ class OperatorConsole:
 
         table = Table(title=f"plan: {plan.protocol} for {', '.join(plan.participants)}, {len(plan.trials)} trial(s), "
                             f"{plan.total_s / 60:.1f} min of recording")
-        for column in ("trial", "conditions", "duration"):
+        for column in ("trial", "conditions", "recorded"):
             table.add_column(column)
         for t in plan.trials:
-            table.add_row(t.conditions.name, t.conditions.describe(), f"{t.duration_s:.0f} s")
+            countdown = f" ({t.countdown_s:.0f} s countdown + {t.duration_s - t.countdown_s:.0f} s)" if t.countdown_s else ""
+            table.add_row(t.conditions.name, t.conditions.describe(), f"{t.duration_s:.0f} s{countdown}")
         self.console.print(table)
-        checks = Table(title="limit checks")
+        self.show_checks(plan)
+
+    def show_checks(self, plan: Plan) -> None:
+        """A summary line of the limit checks, and the failing ones in full (all of them with -v)."""
+        from rich.table import Table
+
+        failed = [c for c in plan.checks if not c.ok]
+        kinds = list(dict.fromkeys(c.what.split(": ", 1)[-1] for c in plan.checks))
+        verdict = "[green]all passed[/]" if not failed else f"[red]{len(failed)} FAILED[/]"
+        self.console.print(f"limit checks: {len(plan.checks)}, {verdict} ({'; '.join(kinds)})", highlight=False)
+        shown = plan.checks if logging.getLogger().isEnabledFor(logging.DEBUG) else failed
+        if not shown:
+            return
+        checks = Table(title="limit checks" if shown is plan.checks else "failed limit checks")
         for column in ("check", "result", "found"):
             checks.add_column(column)
-        for c in plan.checks:
+        for c in shown:
             checks.add_row(c.what, "[green]ok[/]" if c.ok else "[red]FAIL[/]", c.detail)
         self.console.print(checks)
 
@@ -104,8 +119,8 @@ class OperatorConsole:
         self._stop_live()
         colour = {"complete": "green", "aborted": "red", "skipped": "dim"}.get(result.status, "white")
         pair = result.rate_pair()
-        rates = (f"LiDAR {pair.get('lidar_rate_bpm')} bpm, UWB {pair.get('uwb_rate_bpm')} bpm, "
-                 f"error {pair.get('rate_error_bpm')} bpm") if pair else (result.error or "not scored")
+        rates = (f"LiDAR {_num(pair.get('lidar_rate_bpm'))} bpm, UWB {_num(pair.get('uwb_rate_bpm'))} bpm, "
+                 f"error {_num(pair.get('rate_error_bpm'))} bpm") if pair else (result.error or "not scored")
         self.console.print(f"  {result.name}: [{colour}]{result.status}[/] – {rates}", highlight=False)
 
     def _stop_live(self) -> None:
@@ -122,16 +137,18 @@ class OperatorConsole:
         for column in ("trial", "conditions", "status", "depth Hz", "UWB Hz", "LiDAR bpm", "UWB bpm", "error bpm", "note"):
             table.add_column(column, overflow="fold")
 
-        def num(value: Any, digits: int = 2) -> str:
-            return "–" if value is None else f"{value:.{digits}f}"
-
         for t in result.trials:
             pair = t.rate_pair()
             describe = next((p.conditions.describe() for p in result.plan.trials if p.conditions.name == t.name), "")
-            table.add_row(t.name, describe, t.status, num(t.lidar_hz, 1), num(t.uwb_hz, 1),
-                          num(pair.get("lidar_rate_bpm")), num(pair.get("uwb_rate_bpm")),
-                          num(pair.get("rate_error_bpm"), 3), t.error or "")
+            table.add_row(t.name, describe, t.status, _num(t.lidar_hz, 1), _num(t.uwb_hz, 1),
+                          _num(pair.get("lidar_rate_bpm")), _num(pair.get("uwb_rate_bpm")),
+                          _num(pair.get("rate_error_bpm")), t.error or "")
         self.console.print(table)
+
+
+def _num(value: Any, digits: int = 2) -> str:
+    """Rates in bpm with 2 decimals, frame rates with 1: the same in the trial lines and the summary."""
+    return "–" if value is None else f"{value:.{digits}f}"
 
 
 class _LineRenderable:

@@ -12,19 +12,26 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from rig import strict_json
 from rig.report import build_report
 from rig.run import run_protocol
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    root = Path(args.output_dir)
-    speeds = ",".join(str(int(s)) for s in args.speeds)
-    print(f"lidar-rig demo: the speed protocol ({speeds} cm/s, {args.trial_s:g} s each) on the simulated rig; "
-          f"archive {root}")
+    """Exit 0 when every trial is complete and within the quality limits, 1 otherwise (the README's codes)."""
+    root = Path(args.root if args.root is not None else args.demo_root)
+    speeds = ",".join(f"{s:g}" for s in args.speeds)
+    print(f"lidar-rig demo: the speed protocol ({', '.join(f'{s * 100:g}' for s in args.speeds)} cm/s, "
+          f"{args.trial_s:g} s each) on the simulated rig; archive {root}")
     session = run_protocol("speed", args.participant, sim=True, root=root, assume_yes=True,
-                           overrides={"trial_s": args.trial_s, "speeds_cm_s": speeds})
+                           overrides={"trial_s": args.trial_s, "speeds_m_s": speeds})
     report = build_report(session.session_id, root=root)
-    print(f"session {session.session_id}: "
-          f"{sum(t.status == 'complete' for t in session.trials)} of {len(session.trials)} trials complete")
+    good = sum(t.status == "complete" for t in session.trials)
+    print(f"session {session.session_id}: {good} of {len(session.trials)} trials complete")
     print(f"report: {report}")
-    return 0 if all(t.status == "complete" for t in session.trials) else 1
+    print(f"archive: {root}; list it with `rig sessions list --root {root}`, "
+          f"show this session with `rig sessions show {session.session_id} --root {root}`")
+    if args.json:
+        strict_json.emit({"session": session.session_id, "archive": str(root), "report": str(report),
+                          "trials": {t.name: t.status for t in session.trials}})
+    return 0 if good == len(session.trials) else 1

@@ -19,7 +19,6 @@ import argparse
 import asyncio
 import contextlib
 import enum
-import json
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -31,6 +30,7 @@ import numpy as np
 import pyrealsense2 as rs
 from serial.tools.list_ports_common import ListPortInfo
 
+from rig import strict_json
 from rig.connect import why_no_bluetooth
 from rig.device_set import DeviceSet, SearchPlaces
 from rig.errors import RigError
@@ -110,9 +110,21 @@ class DevicesReport:
     def all_ok(self) -> bool:
         return all(d.status is ProbeStatus.OK for d in self.devices)
 
+    @property
+    def missing(self) -> list[str]:
+        """The kinds a trial needs (LiDAR, radar, base) of which no device answered."""
+        answering = {d.kind for d in self.devices if d.status is ProbeStatus.OK}
+        return [kind for kind in (KIND_LIDAR, KIND_RADAR, KIND_BASE) if kind not in answering]
+
+    @property
+    def ready(self) -> bool:
+        """A trial can run: one answering device of each kind and none failing."""
+        return self.all_ok and not self.missing
+
     def as_json(self) -> dict[str, Any]:
-        return {"simulated": self.simulated, "all_ok": self.all_ok, "elapsed_s": round(self.elapsed_s, 3),
-                "devices": [d.as_json() for d in self.devices], "notes": self.notes}
+        return {"simulated": self.simulated, "all_ok": self.all_ok, "ready": self.ready, "missing": self.missing,
+                "elapsed_s": round(self.elapsed_s, 3), "devices": [d.as_json() for d in self.devices],
+                "notes": self.notes}
 
 
 # -- bounded calls -----------------------------------------------------------------------------
@@ -443,6 +455,9 @@ def print_table(report: DevicesReport) -> None:
         console.print("nothing attached")
     for note in report.notes:
         console.print(f"  {note}", highlight=False)
+    if report.missing:
+        console.print(f"[red]not ready for a trial:[/red] no answering {', '.join(report.missing)}; attach it and "
+                      "run rig devices again (docs/lab-setup.md)", highlight=False)
 
 
 def profile_from_report(report: DevicesReport, base: Any) -> Any:
@@ -493,7 +508,7 @@ def write_profile(path: Path, report: DevicesReport, base: Any, force: bool) -> 
 
 
 def cli_devices(args: argparse.Namespace) -> int:
-    """Exit 0 when every device found answered its probe (also when none is attached), else 1."""
+    """Exit 0 when a trial could run (an answering L515, X4M05 and base, none failing), else 1."""
     from rig.run import choose_device_set
 
     scan = args.scan_timeout if args.scan_timeout is not None else (1.0 if args.sim else 3.0)
@@ -505,10 +520,10 @@ def cli_devices(args: argparse.Namespace) -> int:
         written = write_profile(Path(args.write_profile), report, device_set.profile, args.force)
         report.notes.append(f"wrote rig profile {written}")
     if args.json:
-        print(json.dumps(report.as_json()))
+        strict_json.emit(report.as_json())
     else:
         print_table(report)
-    return 0 if report.all_ok else 1
+    return 0 if report.ready else 1
 
 
 __all__ = ["DeviceProbe", "DevicesReport", "ProbeSettings", "ProbeStatus", "probe_all", "probe_device_set",

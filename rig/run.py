@@ -46,7 +46,7 @@ from protocols.api import (
     make_plan,
     params_json,
 )
-from rig.archive import Archive, validate_pseudonym
+from rig.archive import Archive, default_root, validate_pseudonym
 from rig.console import OperatorConsole
 from rig.device_set import DeviceSet, LabDeviceSet
 from rig.errors import RigError
@@ -417,7 +417,6 @@ def check_disk(plan: Plan, root: Path | str | None) -> None:
     """The longest trial fits on the archive's disk, with the recorder's reserve (checked again per trial)."""
     import shutil
 
-    from rig.archive import default_root
     from rig.record.recorder import RecorderConfig
 
     folder = Path(root) if root is not None else default_root()
@@ -460,7 +459,7 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
     overrides = dict(overrides or {})
     device_set = device_set or choose_device_set(sim, rig)
     profile = device_set.profile
-    archive_root = root if root is not None else profile.archive_root()
+    archive_root = Path(root) if root is not None else default_root(profile.archive_root())
     archive = Archive(archive_root) if resume else None  # a new session's archive is touched only once devices are found
     stored = _resume_params(archive, resume, name, participants) if resume is not None and archive else None
     params = resolve_params(spec, overrides, stored)

@@ -29,7 +29,7 @@ def cli_run(args: argparse.Namespace) -> int:
     result = run_protocol(args.protocol, args.participant, sim=args.sim, overrides=parse_overrides(args.overrides),
                           root=args.root, assume_yes=args.yes, dry_run=args.dry_run, resume=args.resume, rig=args.rig)
     if args.json:
-        print(strict_json.dumps(session_json(result)))
+        strict_json.emit(session_json(result))
     bad = [t for t in result.trials if t.status == "aborted" or (t.status == "complete" and t.error)]
     return 1 if bad else 0
 

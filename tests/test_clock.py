@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import io
 import json
-from contextlib import redirect_stdout
 
 import numpy as np
 import pytest
@@ -265,17 +263,17 @@ def test_bad_records_raise_one_line_errors() -> None:
 
 
 # ------------------------------------------------------------------ bench
-def test_bench_sync_json_shape() -> None:
+def test_bench_sync_json_shape(capsys: pytest.CaptureFixture[str]) -> None:
+    from rig import cli
     from rig.clock.bench import add_bench_sync_arguments, bench_sync
 
-    parser = argparse.ArgumentParser()
-    add_bench_sync_arguments(parser)
-    out = io.StringIO()
-    with redirect_stdout(out):
-        bench_sync(parser.parse_args(["--duration", "40", "--json"]))
-    result = json.loads(out.getvalue())
+    code = cli.main(["bench", "sync", "--duration", "40", "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert code == (0 if all(d["p99_ms"] <= result["goal_p99_ms"] for d in result["devices"].values()) else 1)
     assert set(result["devices"]) == {"l515", "x4m05", "robot_base"}
     for stats in result["devices"].values():
         assert 0 < stats["p50_ms"] <= stats["p99_ms"] <= stats["max_ms"] < 50
+    parser = argparse.ArgumentParser()
+    add_bench_sync_arguments(parser)
     with pytest.raises(RigError, match="--duration"):
         bench_sync(parser.parse_args(["--duration", "1"]))

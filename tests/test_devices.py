@@ -53,7 +53,7 @@ def test_devices_sim_json_lists_one_answering_device_of_each_kind() -> None:
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     report = json.loads(proc.stdout)
-    assert report["simulated"] is True and report["all_ok"] is True
+    assert report["simulated"] is True and report["all_ok"] is True and report["ready"] is True
     by_kind = {kind: [d for d in report["devices"] if d["kind"] == kind] for kind in (KIND_LIDAR, KIND_RADAR, KIND_BASE)}
     assert all(len(found) == 1 for found in by_kind.values()), report["devices"]
     (lidar,), (radar,), (base,) = by_kind.values()
@@ -89,10 +89,11 @@ def test_write_profile_names_what_was_found_and_never_overwrites(tmp_path: Path)
 @no_hardware_here
 def test_devices_without_hardware_says_nothing_is_attached_quickly() -> None:
     proc = rig_cli("devices", "--json", "--scan-timeout", "1", env={"DBUS_SYSTEM_BUS_ADDRESS": NO_DBUS})
-    assert proc.returncode == 0, proc.stderr
+    assert proc.returncode == 1, proc.stderr  # nothing to run a trial with: not a success
     assert "Traceback" not in proc.stderr
     report = json.loads(proc.stdout)
-    assert report["devices"] == [] and report["all_ok"] is True
+    assert report["devices"] == [] and report["all_ok"] is True and report["ready"] is False
+    assert report["missing"] == [KIND_LIDAR, KIND_RADAR, KIND_BASE]
     assert report["elapsed_s"] < 3.0  # the probing itself; the rest is Python importing the CLI
     notes = " | ".join(report["notes"])
     assert "no L515" in notes and "303A:1001" in notes and "no Bluetooth adapter" in notes
@@ -103,9 +104,9 @@ def test_devices_table_without_hardware(monkeypatch: pytest.MonkeyPatch, capsys:
     from rig.cli import main
 
     monkeypatch.setenv("DBUS_SYSTEM_BUS_ADDRESS", NO_DBUS)
-    assert main(["devices", "--scan-timeout", "1"]) == 0
+    assert main(["devices", "--scan-timeout", "1"]) == 1
     out = capsys.readouterr().out
-    assert "nothing attached" in out and "no Bluetooth adapter" in out
+    assert "nothing attached" in out and "no Bluetooth adapter" in out and "not ready for a trial" in out
 
 
 def test_bad_probe_timeout_is_one_line_error(capsys: pytest.CaptureFixture[str]) -> None:

@@ -27,7 +27,7 @@ from rig.format import topics
 from rig.profile import builtin_profile
 from rig.run import LiveTrial, RunHooks, run_protocol
 
-FAST = {"trial_s": "21", "countdown_s": "2", "speeds_cm_s": "0,10"}
+FAST = {"trial_s": "21", "countdown_s": "2", "speeds_m_s": "0,0.1"}
 """Two speeds, 23 s trials: the shortest that still give the score its 20 s of LiDAR/UWB overlap."""
 
 
@@ -61,9 +61,9 @@ def test_default_plans_are_the_papers_trials() -> None:
 
 
 def test_each_limit_check_fails_when_it_should() -> None:
-    too_fast = plan_of("speed", {"speeds_cm_s": "10,40"})
+    too_fast = plan_of("speed", {"speeds_m_s": "0.1,0.4"})
     assert [c.what for c in too_fast.failures()] == ["speed_40: speed ≤ base limit"]
-    too_close = plan_of("speed", {"distance_m": "0.85", "speeds_cm_s": "20"})
+    too_close = plan_of("speed", {"distance_m": "0.85", "speeds_m_s": "0.2"})
     (failure,) = too_close.failures()
     assert failure.what == "speed_20: clearance to P07" and "closest 0.78 m" in failure.detail
     too_far = plan_of("distance", {"span_m": "0.95"})
@@ -73,11 +73,11 @@ def test_each_limit_check_fails_when_it_should() -> None:
 
 
 def test_overrides_are_typed_and_bad_ones_are_one_line_errors() -> None:
-    params = apply_overrides(PROTOCOLS["speed"].params_type(), parse_overrides(["trial_s=20", "speeds_cm_s=0, 20"]), "speed")
-    assert params.trial_s == 20.0 and params.speeds_cm_s == (0.0, 20.0)
+    params = apply_overrides(PROTOCOLS["speed"].params_type(), parse_overrides(["trial_s=20", "speeds_m_s=0, 0.2"]), "speed")
+    assert params.trial_s == 20.0 and params.speeds_m_s == (0.0, 0.2)
     cases = {"trial_s=abc": "--set trial_s=abc: expected a number",
              "countdown_s=1.5": "--set countdown_s=1.5: expected an integer",
-             "speeds_cm_s=,": "--set speeds_cm_s=,: expected comma-separated numbers",
+             "speeds_m_s=,": "--set speeds_m_s=,: expected comma-separated numbers",
              "trail_s=3": "--set trail_s: protocol speed has no parameter 'trail_s'",
              "trial_s=-3": "--set trial_s: -3.0 must not be negative"}
     for pair, message in cases.items():
@@ -113,7 +113,7 @@ def test_multi_person_needs_two_distinct_pseudonyms(tmp_path: Path) -> None:
 
 def test_a_failing_limit_moves_nothing_and_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     argv = ["run", "speed", "--participant", "P07", "--sim", "--yes", "--root", str(tmp_path),
-            "--set", "speeds_cm_s=0,40", "--set", "trial_s=21"]
+            "--set", "speeds_m_s=0,0.4", "--set", "trial_s=21"]
     assert cli.main(argv) == 2
     out, err = capsys.readouterr()
     assert err.strip().splitlines() == ["rig: error: plan check failed, nothing moved: speed_40: speed ≤ base limit: "
@@ -124,12 +124,14 @@ def test_a_failing_limit_moves_nothing_and_is_one_line(tmp_path: Path, capsys: p
 
 
 def test_dry_run_prints_plan_duration_and_limits(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    argv = ["run", "speed", "--participant", "P07", "--dry-run", "--root", str(tmp_path), "--set", "speeds_cm_s=0,20"]
+    argv = ["run", "speed", "--participant", "P07", "--dry-run", "--root", str(tmp_path), "--set", "speeds_m_s=0,0.2"]
     assert cli.main(argv) == 0
     out = capsys.readouterr().out
-    assert "2 trial(s), 126 s of recording; nothing moved" in out
+    assert "2 trial(s), 126 s of recording; nothing moved" in out and "63 s (3 s countdown + 60 s)" in out
+    # Passing checks are one summary line naming each kind; only failures get rows.
+    assert "limit checks: 11, all passed" in out and "failed limit checks" not in out
     for check in ("speed ≤ base limit", "travel within limits", "clearance to P07", "long enough to score"):
-        assert f"speed_20: {check}" in out
+        assert check in out and f"speed_20: {check}" not in out
     assert not tmp_path.exists() or not list(tmp_path.iterdir())
 
 
@@ -207,7 +209,7 @@ def test_finished_trial_is_recorded_catalogued_and_scored(interrupted) -> None:
     archive = Archive(root)
     session = archive.session(session_id)
     assert session.protocol == "speed" and session.participant == "P07"
-    assert session.conditions["params"]["speeds_cm_s"] == [0.0, 10.0]
+    assert session.conditions["params"]["speeds_m_s"] == [0.0, 0.1]
     trial = archive.trial(f"{session_id}/speed_0")
     assert trial.status == "complete" and trial.conditions["speed_m_s"] == 0.0 and trial.conditions["distance_m"] == 2.0
     path = archive.trial_path(trial)
@@ -277,7 +279,7 @@ def test_resume_skips_the_finished_trial_and_retries_the_aborted_one(interrupted
 @pytest.mark.slow
 def test_sigint_to_rig_run_aborts_the_trial_and_exits_130(tmp_path: Path) -> None:
     argv = [sys.executable, "-m", "rig.cli", "run", "speed", "--participant", "P07", "--sim", "--yes",
-            "--root", str(tmp_path), "--set", "speeds_cm_s=10", "--set", "trial_s=60"]
+            "--root", str(tmp_path), "--set", "speeds_m_s=0.1", "--set", "trial_s=60"]
     proc = subprocess.Popen(argv, cwd=Path(__file__).parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     from rig.record.recover import scan
@@ -345,7 +347,7 @@ def test_the_lab_device_set_over_simulator_places_records_what_sim_records(inter
 
     root = tmp_path / "archive"
     result = run_protocol("speed", "P07", device_set=LabDeviceSet(profile, places=simulator_places),
-                          overrides={**FAST, "speeds_cm_s": "0"}, root=root, quiet=True)
+                          overrides={**FAST, "speeds_m_s": "0"}, root=root, quiet=True)
     lab_archive, sim_archive = Archive(root), Archive(sim_root)
     (lab,) = lab_archive.trials(result.session_id)
     sim = sim_archive.trial(f"{sim_session}/speed_0")
@@ -382,7 +384,7 @@ def test_a_device_lost_mid_trial_aborts_it_base_stopped_file_readable_reason_cat
             lost["world"].l515.unplug()
 
     with pytest.raises(RigError, match="speed_10: l515 lost") as err:
-        run_protocol("speed", "P07", sim=True, overrides={**FAST, "speeds_cm_s": "10"}, root=tmp_path, quiet=True,
+        run_protocol("speed", "P07", sim=True, overrides={**FAST, "speeds_m_s": "0.1"}, root=tmp_path, quiet=True,
                      hooks=RunHooks(on_tick=unplug))
     assert "\n" not in str(err.value)
     (trial,) = Archive(tmp_path).trials()
@@ -401,7 +403,7 @@ def test_kill_9_mid_trial_shows_interrupted_and_resume_recovers_it_then_retries(
     from rig.record.recover import scan
 
     argv = [sys.executable, "-m", "rig.cli", "run", "speed", "--participant", "P07", "--sim", "--yes",
-            "--root", str(tmp_path), *[f"--set={k}={v}" for k, v in {**FAST, "speeds_cm_s": "0"}.items()]]
+            "--root", str(tmp_path), *[f"--set={k}={v}" for k, v in {**FAST, "speeds_m_s": "0"}.items()]]
     proc = subprocess.Popen(argv, cwd=Path(__file__).parents[1], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)
     try:

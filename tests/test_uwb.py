@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
@@ -111,10 +110,10 @@ def test_bad_input_is_a_rig_error() -> None:
 
 
 def test_bench_uwb_prints_one_json_object(capsys: pytest.CaptureFixture[str]) -> None:
-    parser = argparse.ArgumentParser()
-    uwb.add_arguments(parser)
-    args = parser.parse_args(["--distances", "1", "4", "--rates", "12", "--seeds", "1", "--duration", "40", "--json"])
-    assert uwb.bench_uwb(args) == 0
+    from rig import cli
+
+    assert cli.main(["bench", "uwb", "--distances", "1", "4", "--rates", "12", "--seeds", "1", "--duration", "40",
+                     "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert [row["distance_m"] for row in report["rows"]] == [1.0, 4.0]
     assert all(row["trials"] == 1 for row in report["rows"])

@@ -118,6 +118,12 @@ def cli_import_realsense(args: object) -> int:
     print(f"{summary.source} -> {summary.output}: {summary.frames} depth frames "
           f"{summary.width}x{summary.height} ({summary.dropped} dropped in the recording, "
           f"timestamps {summary.timestamp_domain})")
+    if getattr(args, "json", False):
+        from dataclasses import asdict
+
+        from rig import strict_json
+
+        strict_json.emit(asdict(summary), default=str)
     return 0
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import threading
 import time
@@ -27,6 +26,8 @@ import zlib
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+from rig import strict_json
 
 
 @dataclass
@@ -72,11 +73,10 @@ class L515RigBenchRow:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seconds", type=float, default=None,
-                        help="streaming time per depth mode (default 3; 60 with --with-rig)")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="streaming time per depth mode, s (default 3; 60 with --with-rig)")
     parser.add_argument("--modes", default="320x240,640x480", help="comma-separated WxH (1024x768 also valid)")
-    parser.add_argument("--distance", type=float, default=2.0, help="person distance (m)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--distance", type=float, default=2.0, help="person distance, m")
     parser.add_argument("--with-rig", action="store_true",
                         help="run the other simulators, their drivers and a recorder-like consumer beside the L515 "
                              "(first mode of --modes only)")
@@ -217,10 +217,10 @@ async def _measure_with_rig(width: int, height: int, seconds: float, distance_m:
 
 def bench_l515_with_rig(args: argparse.Namespace) -> int:
     (w, h), *_ = _parse_modes(args.modes)
-    row = asyncio.run(_measure_with_rig(w, h, args.seconds if args.seconds is not None else 60.0, args.distance,
+    row = asyncio.run(_measure_with_rig(w, h, args.duration if args.duration is not None else 60.0, args.distance,
                                         render_process=args.render == "process"))
     if args.json:
-        print(json.dumps({"bench": "l515", "with_rig": True, "target_rate_hz": 29.0, "rows": [asdict(row)]}))
+        strict_json.emit({"bench": "l515", "with_rig": True, "target_rate_hz": 29.0, "rows": [asdict(row)]})
         return 0
     from rich.console import Console
     from rich.table import Table
@@ -240,10 +240,10 @@ def bench_l515_with_rig(args: argparse.Namespace) -> int:
 def bench_l515(args: argparse.Namespace) -> int:
     if args.with_rig:
         return bench_l515_with_rig(args)
-    seconds = args.seconds if args.seconds is not None else 3.0
+    seconds = args.duration if args.duration is not None else 3.0
     rows = [measure_mode(w, h, seconds, args.distance) for w, h in _parse_modes(args.modes)]
     if args.json:
-        print(json.dumps({"bench": "l515", "target_rate_hz": 30.0, "rows": [asdict(r) for r in rows]}))
+        strict_json.emit({"bench": "l515", "target_rate_hz": 30.0, "rows": [asdict(r) for r in rows]})
         return 0
     from rich.console import Console
     from rich.table import Table

@@ -255,14 +255,20 @@ def check(source: ModelSource = SELFIE_SEGMENTATION) -> dict[str, object]:
 
 
 def cli(args: argparse.Namespace) -> int:
-    """``rig models build|path|check``: print one line each."""
+    """``rig models build|path|check``: print one line each (``--json``: one object)."""
+    from rig import strict_json
+
     if args.models_cmd == "build":
-        print(build(force=bool(getattr(args, "force", False))))
+        result = {"path": str(build(force=bool(getattr(args, "force", False))))}
+        print(result["path"])
     elif args.models_cmd == "path":
-        print(default_model_path())
+        result = {"path": str(default_model_path())}
+        print(result["path"])
     elif args.models_cmd == "check":
         result = check()
         print(f"ok {result['path']} sha256={result['sha256']}")
     else:
         raise RigError(f"models: unknown subcommand {args.models_cmd!r}")
+    if getattr(args, "json", False):
+        strict_json.emit(result)
     return 0

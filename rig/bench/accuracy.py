@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rig import strict_json
+
 SPEEDS_CM_S = (0, 5, 10, 15, 20, 30)
 DISTANCES_M = (1, 2, 3, 4, 5)
 QUICK_SPEEDS_CM_S = (0, 10, 20)
@@ -116,12 +118,11 @@ def summarise(results: list[dict]) -> dict:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="reduced grid (3 speeds × 3 distances, 1 seed, 30 s)")
     parser.add_argument("--seeds", type=int, default=None, help="trials per cell (default 3, quick 1)")
-    parser.add_argument("--duration", type=float, default=None, help="seconds per trial (default 60, quick 30)")
-    parser.add_argument("--fps", type=float, default=10.0, help="frames per second analysed")
+    parser.add_argument("--duration", type=float, default=None, help="per trial, s (default 60, quick 30)")
+    parser.add_argument("--rate", type=float, default=10.0, help="frames analysed per second, Hz (default 10)")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
     parser.add_argument("--log", default=None,
                         help="append each trial's result to this JSON-lines file as it finishes (kept if interrupted)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object to stdout")
 
 
 def bench_accuracy(args: argparse.Namespace) -> int:
@@ -129,7 +130,7 @@ def bench_accuracy(args: argparse.Namespace) -> int:
 
     seeds = args.seeds or (1 if args.quick else 3)
     duration = args.duration or (30.0 if args.quick else 60.0)
-    cases = make_cases(args.quick, seeds, duration, args.fps)
+    cases = make_cases(args.quick, seeds, duration, args.rate)
     results: list[dict] = []
     log = open(args.log, "a") if args.log else None
 
@@ -153,7 +154,7 @@ def bench_accuracy(args: argparse.Namespace) -> int:
         log.close()
     report = summarise(results)
     if args.json:
-        print(json.dumps(report))
+        strict_json.emit(report)
     else:
         _print_table(report)
     return 0

@@ -9,7 +9,6 @@ that rows from different machines can be compared.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -17,6 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from pipeline.micp import ICPConfig, ReferenceCloud, constant_velocity_init, register_pair, roi_weights
+from rig import strict_json
 from rig.bench.seated_person import SyntheticFrame, person_at, render_seated_person
 from rig.errors import RigError
 
@@ -68,10 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--distances", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0], help="person distances, m")
     parser.add_argument("--frames", type=int, default=60, help="frames per distance (30 Hz)")
     parser.add_argument("--speed", type=float, default=0.20, help="peak device speed along z, m/s")
-    parser.add_argument("--breathing-mm", type=float, default=5.0, help="chest displacement amplitude, mm")
-    parser.add_argument("--noise-mm", type=float, default=2.0, help="depth noise (1 sigma), mm")
-    parser.add_argument("--max-source-points", type=int, default=ICPConfig.max_source_points)
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--breathing", type=float, default=0.005, help="chest displacement amplitude, m (default 0.005)")
+    parser.add_argument("--noise", type=float, default=0.002, help="depth noise (1 sigma), m (default 0.002)")
+    parser.add_argument("--max-source-points", type=int, default=ICPConfig.max_source_points,
+                        help=f"points of each frame the solver uses (default {ICPConfig.max_source_points})")
 
 
 def _bench_scene(distance_m: float, args: argparse.Namespace) -> tuple[SyntheticFrame, list[np.ndarray], np.ndarray, np.ndarray]:
@@ -80,10 +80,10 @@ def _bench_scene(distance_m: float, args: argparse.Namespace) -> tuple[Synthetic
     times = np.arange(args.frames) / 30.0
     motion_hz, breath_hz = 0.5, 0.25  # device goes to and fro at args.speed peak; 15 breaths a minute
     device_z = args.speed / (2 * math.pi * motion_hz) * np.sin(2 * math.pi * motion_hz * times)
-    chest_toward = args.breathing_mm / 1000 * 0.5 * (1 - np.cos(2 * math.pi * breath_hz * times))
-    first = render_seated_person(person_at(distance_m), 0.0, args.noise_mm / 1000, rng)
+    chest_toward = args.breathing * 0.5 * (1 - np.cos(2 * math.pi * breath_hz * times))
+    first = render_seated_person(person_at(distance_m), 0.0, args.noise, rng)
     frames = [
-        render_seated_person(person_at(distance_m - dz), -chest, args.noise_mm / 1000, rng).points
+        render_seated_person(person_at(distance_m - dz), -chest, args.noise, rng).points
         for dz, chest in zip(device_z, chest_toward)
     ]
     return first, frames, device_z, chest_toward
@@ -140,14 +140,14 @@ def bench_micp(args: argparse.Namespace) -> int:
     config = ICPConfig(max_source_points=args.max_source_points)
     rows = [_bench_distance(d, args, config) for d in args.distances]
     if args.json:
-        print(json.dumps({"benchmark": "micp", "config": asdict(config), "rows": [asdict(r) for r in rows]}))
+        strict_json.emit({"benchmark": "micp", "config": asdict(config), "rows": [asdict(r) for r in rows]})
         return 0
     from rich.console import Console
     from rich.table import Table
 
     table = Table(
-        title=f"ICP+MICP per frame: {args.frames} frames, device {args.speed} m/s, chest {args.breathing_mm} mm, "
-        f"noise {args.noise_mm} mm"
+        title=f"ICP+MICP per frame: {args.frames} frames, device {args.speed} m/s, chest {args.breathing * 1e3:g} mm, "
+        f"noise {args.noise * 1e3:g} mm"
     )
     columns = ("dist m", "ref pts", "src pts", "ms med", "ms p90", "cpu ms", "its ICP", "its MICP", "NN pts",
                "dev err mm", "resp corr", "resp gain", "o3d ms/it")

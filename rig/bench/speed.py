@@ -9,11 +9,11 @@ segmentation, instance split, point cloud + SOR, ICP + MICP — exactly as
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
 
+from rig import strict_json
 from rig.simulate import SimulatedTrial, simulate_to_mcap
 
 L515_RATE_HZ = 30.0
@@ -32,10 +32,9 @@ def cached_trial(duration_s: float, seed: int) -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--duration", type=float, default=60.0, help="seconds of 30 Hz L515 recording")
-    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--duration", type=float, default=60.0, help="of 30 Hz L515 recording, s (default 60)")
+    parser.add_argument("--seed", type=int, default=1, help="scene seed (default 1)")
     parser.add_argument("--serial", action="store_true", help="no segmentation look-ahead thread")
-    parser.add_argument("--json", action="store_true", help="print one JSON object to stdout")
 
 
 def bench_speed(args: argparse.Namespace) -> int:
@@ -62,7 +61,7 @@ def bench_speed(args: argparse.Namespace) -> int:
         "rate_bpm": [round(t.respiration_rate_bpm, 3) for t in result.targets],
     }
     if args.json:
-        print(json.dumps(report))
+        strict_json.emit(report)
     else:
         from rich.console import Console
         from rich.table import Table

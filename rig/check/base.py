@@ -677,7 +677,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--key-file", type=Path, help=f"this rig's 32-byte pairing key (raw, or 64 hex digits); "
                                                       f"default: ${KEY_ENV} (hex), else the rig profile's")
     parser.add_argument("--scan-timeout", type=float, default=5.0, help="seconds to scan for the base (default: %(default)s)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
 
 
 def read_key(path: Path | None) -> bytes:

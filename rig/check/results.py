@@ -5,9 +5,10 @@ Shared by every ``rig check`` so that all of them print, serialise and exit alik
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
+
+from rig import strict_json
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ class ConformanceReport:
 def print_report(report: ConformanceReport, as_json: bool) -> int:
     """Print the table (or one JSON object) and return the exit code."""
     if as_json:
-        print(json.dumps(report.as_json(), allow_nan=False))
+        strict_json.emit(report.as_json())
         return report.exit_code()
     from rich.console import Console
     from rich.table import Table

@@ -736,8 +736,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-defect", action="append", default=[], choices=sorted(DEFECTS), metavar="DEFECT",
                         help="with --sim: build the emulator with this firmware bug (repeatable): "
                         + "; ".join(f"{k}: {v}" for k, v in DEFECTS.items()).replace("%", "%%"))  # argparse formats help
-    parser.add_argument("--stream-s", type=float, default=3.0, help="seconds of streaming to judge (default 3)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--stream-s", type=float, default=3.0, help="streaming time to judge, s (default 3)")
 
 
 def _profile_port(args: argparse.Namespace) -> str:

@@ -28,7 +28,6 @@ indistinguishable from an offset): the L515's error includes that floor
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -36,6 +35,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from drivers.sim.clock import DeviceClock, TransportDelay
+from rig import strict_json
 from rig.clock.samples import ESP32_US_WRAP_S, ClockSample, ProbeSample, StampSample
 from rig.clock.sync import ClockConfig, ClockSync, resync
 
@@ -271,10 +271,9 @@ def _summary(results: list[tuple[BenchVariant, list[DeviceResult]]]) -> dict[str
 
 def add_bench_sync_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``rig bench sync``."""
-    parser.add_argument("--duration", type=float, default=600.0, help="simulated seconds per variant (default 600)")
+    parser.add_argument("--duration", type=float, default=600.0, help="simulated time per variant, s (default 600)")
     parser.add_argument("--drift-ppm", type=float, default=100.0, help="device clock drift (default 100 ppm)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
 
 
 add_arguments = add_bench_sync_arguments  # the name the bench group looks for
@@ -289,7 +288,7 @@ def bench_sync(args: argparse.Namespace) -> int:
     results = run_bench(default_variants(args.duration, args.drift_ppm, args.seed))
     summary = _summary(results)
     if args.json:
-        print(json.dumps(summary))
+        strict_json.emit(summary)
     else:
         _print_table(results)
     devices: dict[str, dict[str, float]] = summary["devices"]  # type: ignore[assignment]

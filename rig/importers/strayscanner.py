@@ -563,6 +563,12 @@ def cli_import_strayscanner(args: Any) -> int:
     print(f"{s.source} -> {s.output}: {s.frames} depth frames {s.width}x{s.height} over {s.duration_s:.2f} s "
           f"({s.skipped} skipped), {s.imu_samples} IMU samples, poses {'yes' if s.has_poses else 'no'}, "
           f"confidence {'yes' if s.has_confidence else 'no'}")
+    if args.json:
+        from dataclasses import asdict
+
+        from rig import strict_json
+
+        strict_json.emit(asdict(s), default=str)
     return 0
 
 

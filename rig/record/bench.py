@@ -19,7 +19,6 @@ JSON: ``{"seconds", "messages": {topic: n}, "dropped": {topic: n}, ...}``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import threading
@@ -29,16 +28,16 @@ from typing import Any
 
 import numpy as np
 
+from rig import strict_json
 from rig.record.recorder import Recorder, RecorderConfig, RecordSummary
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--minutes", type=float, default=10.0, help="trial length (default 10)")
+    parser.add_argument("--duration", type=float, default=600.0, help="trial length, s (default 600)")
     parser.add_argument("--source", choices=("replay", "sim"), default="replay",
                         help="replay: pre-rendered frames at real rates; sim: the real simulator session")
     parser.add_argument("--dir", default=None, help="where to write the trial file (default: a temporary folder)")
     parser.add_argument("--keep", action="store_true", help="keep the recorded file")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def _depth_frames(n: int) -> tuple[list[np.ndarray], Any]:
@@ -151,7 +150,7 @@ def bench_record(args: argparse.Namespace) -> int:
     folder = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="rig-bench-record-"))
     path = folder / f"bench-record-{args.source}.mcap"
     cpu0, wall0 = time.process_time(), time.monotonic()
-    summary = run_replay(args.minutes, path) if args.source == "replay" else run_sim(args.minutes, path)
+    summary = run_replay(args.duration / 60, path) if args.source == "replay" else run_sim(args.duration / 60, path)
     cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
     report = {
         "source": args.source, "seconds": round(summary.seconds, 3), "messages": summary.messages,
@@ -167,7 +166,7 @@ def bench_record(args: argparse.Namespace) -> int:
         except OSError:
             pass
     if args.json:
-        print(json.dumps(report, default=str))
+        strict_json.emit(report, default=str)
         return 0
     from rich.console import Console
     from rich.table import Table

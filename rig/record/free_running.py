@@ -135,11 +135,14 @@ def cli_record(args: argparse.Namespace) -> int:
     """``rig record``: exit 0 when the recording ran its course, 130 when Ctrl-C/SIGTERM cut it short."""
     from rich.console import Console
 
+    from rig import strict_json
+    from rig.archive import default_root
     from rig.run import choose_device_set
 
     device_set = choose_device_set(args.sim, args.rig)
     prefix = "sim" if device_set.simulated else "lab"
-    output = Path(args.output or time.strftime(f"recordings/{prefix}-%Y%m%d-%H%M%S.mcap"))
+    folder = Path(args.root) if args.root is not None else default_root(device_set.profile.archive_root())
+    output = Path(args.output or folder / time.strftime(f"{prefix}-%Y%m%d-%H%M%S.mcap"))
     run = FreeRunning(output=output, participant=args.participant, distance_m=args.distance,
                       duration_s=args.duration, speed_m_s=args.speed, span_m=args.span, color=args.color,
                       seed=args.seed)
@@ -155,6 +158,10 @@ def cli_record(args: argparse.Namespace) -> int:
     dropped = sum(summary.dropped.values())
     print(f"wrote {summary.path}: {total} messages over {summary.seconds:.1f} s, {dropped} dropped, "
           f"{summary.bytes_written / 1e6:.1f} MB" + (f" (interrupted: {interrupted})" if interrupted else ""))
+    if args.json:
+        strict_json.emit({"path": str(summary.path), "seconds": summary.seconds, "messages": summary.messages,
+                          "dropped": summary.dropped, "bytes_written": summary.bytes_written,
+                          "interrupted": interrupted or None})
     return 130 if interrupted else 0
 
 

@@ -24,6 +24,7 @@ from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, 
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from rig import strict_json
 from rig.errors import RigError
 from rig.format import META_CLOCK_CONFIG, PROFILE, topics
 from rig.outputs import atomic_output
@@ -183,6 +184,10 @@ def cli_recover(args: Any) -> int:
     print(f"kept {sum(t.count for t in result.topics.values())} messages over {_fmt_span(result.span_ns)}")
     for topic, t in sorted(result.topics.items()):
         print(f"  {topic:<28} {t.count:>8}")
+    if args.json:
+        strict_json.emit({"source": str(path), "output": str(out), "complete": result.complete,
+                          "cut_reason": result.cut_reason or None, "damaged": [d.line() for d in result.damaged],
+                          "messages": {topic: t.count for topic, t in sorted(result.topics.items())}})
     return 0
 
 
@@ -297,11 +302,9 @@ def cli_inspect(args: Any) -> int:
 
     report = inspect(args.file)
     if getattr(args, "json", False):
-        from rig import strict_json
-
         out = dict(report)
         out["topics"] = [vars(t) for t in report["topics"]]
-        print(strict_json.dumps(out, default=str))
+        strict_json.emit(out, default=str)
         return 1 if report["damaged"] else 0
     console = Console()
     if not console.is_terminal:  # piped: never truncate topic names

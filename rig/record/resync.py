@@ -124,4 +124,9 @@ def cli_resync(args) -> int:
         print("kept at the recorded time (no clock segment explains them): "
               + ", ".join(f"{t} {n}" for t, n in sorted(result.unmapped.items())))
     print(f"wrote {result.output} ({sum(result.moved.values())} messages re-timed)")
+    if args.json:
+        from rig import strict_json
+
+        strict_json.emit({"output": str(result.output), "moved": result.moved, "unmapped": result.unmapped,
+                          "shift_ms": result.shift_ms})
     return 0

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.analyze import PipelineConfig
+from rig import strict_json
 from rig.errors import RigError
 from rig.score.chain import ScoreReport, score_recording
 from rig.score.metrics import ScoreConfig
@@ -63,7 +64,7 @@ def run_score(args: argparse.Namespace) -> int:
         if not args.json:
             _print_report(report, stored=trial is not None)
     if args.json:
-        print(json.dumps(reports[0] if len(reports) == 1 else {"reports": reports}))
+        strict_json.emit(reports[0] if len(reports) == 1 else {"reports": reports})
     return 0
 
 
