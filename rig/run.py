@@ -49,12 +49,13 @@ from protocols.api import (
     params_json,
 )
 from rig import quality as gates
-from rig.archive import FINISHED, Archive, validate_pseudonym
+from rig.archive import FINISHED, Archive, default_root, validate_pseudonym
 from rig.console import OperatorConsole
 from rig.device_set import DeviceSet, LabDeviceSet
 from rig.errors import RigError
 from rig.format import topics
 from rig.interrupts import OperatorAbort, deferred_interrupts, reason_of, sigterm_as_abort
+from rig.outputs import atomic_output
 from rig.record.motion import ProfileTask
 from rig.record.session import RecordingSession, SessionConfig
 
@@ -363,13 +364,18 @@ class LiveRig:
         return result
 
     def _score(self, trial_id: str, path: Path, conditions: TrialConditions, analyses: Sequence[Analysis]) -> dict[str, Any]:
-        from rig.score import catalog_scores, score_path, score_recording
+        from rig.pipeline_outputs import outputs_path, write_pipeline_outputs
+        from rig.score import catalog_scores, match_respiration, score_matched, score_path
 
         self.console.note(f"{conditions.name}: scoring against the UWB reference … (Ctrl-C leaves it for --resume)")
         try:
-            report = score_recording(path)
+            matched = match_respiration(path)
+            report = score_matched(path, matched)
             data = report.to_json()
-            score_path(path).write_text(json.dumps(data, indent=1))
+            # Both derived from the (never rewritten) recording: a re-score after --resume replaces them.
+            with atomic_output(score_path(path), inputs=[path], force=True) as tmp:
+                tmp.write_text(json.dumps(data, indent=1))
+            write_pipeline_outputs(matched.lidar, outputs_path(path), source=path, radar=matched.radar, force=True)
             scores = catalog_scores(report)
             for analysis in analyses:
                 scores.update(analysis(path, conditions, data))
@@ -441,7 +447,6 @@ def check_disk(plan: Plan, root: Path | str | None) -> None:
     """The longest trial fits on the archive's disk, with the recorder's reserve (checked again per trial)."""
     import shutil
 
-    from rig.archive import default_root
     from rig.record.recorder import RecorderConfig
 
     folder = Path(root) if root is not None else default_root()
@@ -484,7 +489,7 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
     overrides = dict(overrides or {})
     device_set = device_set or choose_device_set(sim, rig)
     profile = device_set.profile
-    archive_root = root if root is not None else profile.archive_root()
+    archive_root = Path(root) if root is not None else default_root(profile.archive_root())
     archive = Archive(archive_root) if resume else None  # a new session's archive is touched only once devices are found
     stored = _resume_params(archive, resume, name, participants) if resume is not None and archive else None
     params = resolve_params(spec, overrides, stored)

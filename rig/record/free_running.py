@@ -26,7 +26,7 @@ from rig.errors import RigError
 from rig.interrupts import deferred_interrupts
 from rig.record.motion import ProfileTask
 from rig.record.recorder import RecordSummary
-from rig.quality import describe_streams, judge, measure_session
+from rig.quality import catalog_json, describe_streams, judge, measure_session
 from rig.record.session import RecordingSession, SessionConfig
 
 POLL_S = 0.25
@@ -139,11 +139,14 @@ def cli_record(args: argparse.Namespace) -> int:
     limits), 130 when Ctrl-C/SIGTERM cut it short."""
     from rich.console import Console
 
+    from rig import strict_json
+    from rig.archive import default_root
     from rig.run import choose_device_set
 
     device_set = choose_device_set(args.sim, args.rig)
     prefix = "sim" if device_set.simulated else "lab"
-    output = Path(args.output or time.strftime(f"recordings/{prefix}-%Y%m%d-%H%M%S.mcap"))
+    folder = Path(args.root) if args.root is not None else default_root(device_set.profile.archive_root())
+    output = Path(args.output or folder / time.strftime(f"{prefix}-%Y%m%d-%H%M%S.mcap"))
     run = FreeRunning(output=output, participant=args.participant, distance_m=args.distance,
                       duration_s=args.duration, speed_m_s=args.speed, span_m=args.span, color=args.color,
                       seed=args.seed)
@@ -164,12 +167,18 @@ def cli_record(args: argparse.Namespace) -> int:
     dropped = sum(summary.dropped.values())
     print(f"wrote {summary.path}: {total} messages over {summary.seconds:.1f} s, {dropped} dropped, "
           f"{summary.bytes_written / 1e6:.1f} MB" + (f" (interrupted: {interrupted})" if interrupted else ""))
-    verdict = None
+    verdict, measured = None, None
     if started:
         measured = measure_session(started[0], summary)
         verdict = judge(measured, started[0].profile.quality)
         print(f"quality: {verdict.status} ({describe_streams(measured)})"
               + "".join(f"\n  degraded: {r}" for r in verdict.reasons))
+    if args.json:
+        strict_json.emit({"path": str(summary.path), "seconds": summary.seconds, "messages": summary.messages,
+                          "dropped": summary.dropped, "bytes_written": summary.bytes_written,
+                          "interrupted": interrupted or None,
+                          "quality": catalog_json(measured, verdict, started[0].profile.quality)
+                          if verdict is not None and measured is not None else None})
     if interrupted:
         return 130
     return 1 if verdict is not None and verdict.degraded else 0

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.analyze import PipelineConfig
+from rig import strict_json
 from rig.errors import RigError
 from rig.score.chain import ScoreReport, score_recording
 from rig.score.metrics import ScoreConfig
@@ -102,8 +103,6 @@ def run_score(args: argparse.Namespace) -> int:
     """``rig score FILE|SESSION`` (options declared in rig/cli.py): score, write ``<trial>.score.json``,
     store the summary in the catalog when the file is archived (and gate it again), print a table or
     ``--json``; for a session, the pooled statistics too (degraded trials left out unless ``--include-degraded``)."""
-    from rig import strict_json
-
     defaults = ScoreConfig()
     config = ScoreConfig(pipeline=PipelineConfig(truth_masks=args.truth_masks),
                          window_s=args.window or defaults.window_s, hop_s=args.hop or defaults.hop_s)
@@ -132,7 +131,7 @@ def run_score(args: argparse.Namespace) -> int:
         out: dict[str, Any] = reports[0] if len(reports) == 1 and not session else {"reports": reports}
         if pooled is not None:
             out["pooled"] = pooled
-        print(strict_json.dumps(out))
+        strict_json.emit(out)
     elif pooled is not None:
         _print_pooled(pooled)
     return 0
