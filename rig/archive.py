@@ -215,7 +215,8 @@ class Trial:
     scores: dict[str, Any] | None
     added_at: str
     reason: str = ""
-    """Why the trial ended early (Ctrl-C, a lost device, …); empty for a complete one."""
+    """Why the trial ended early (Ctrl-C, a lost device, …), or for a degraded one its quality reasons
+    joined by ``; ``; empty for a complete one."""
     original: str = ""
     """For a recovered trial: the interrupted file it was rebuilt from (relative to the root)."""
     quality: dict[str, Any] | None = None
@@ -597,12 +598,13 @@ class Archive:
         """Store a trial's gated quality (numbers, ``status``, ``reasons``); a trial recorded whole becomes
         ``degraded`` when the verdict is, and ``complete`` again when a later gate (a rescoring) clears it."""
         trial = self.trial(trial_id)
-        status = trial.status
-        if status in FINISHED:
-            status = "degraded" if quality.get("status") == "degraded" else "complete"
+        status, reason = trial.status, trial.reason
+        if status in FINISHED:  # a degraded trial's reason is its verdict's; a complete one has none
+            degraded = quality.get("status") == "degraded"
+            status, reason = ("degraded", "; ".join(quality.get("reasons") or [])) if degraded else ("complete", "")
         with self._write_transaction():
-            self.db.execute("UPDATE trials SET quality = ?, status = ? WHERE id = ?",
-                            (strict_json.dumps(quality), status, trial_id))
+            self.db.execute("UPDATE trials SET quality = ?, status = ?, reason = ? WHERE id = ?",
+                            (strict_json.dumps(quality), status, reason, trial_id))
         return self.trial(trial_id)
 
     def set_scores(self, trial_id: str, scores: dict[str, Any]) -> Trial:
@@ -768,7 +770,7 @@ def run_sessions(args: argparse.Namespace) -> int:
             for t in trials:
                 duration = "–" if t.duration_s is None else f"{t.duration_s:.1f} s"
                 scored = "scored" if t.scores else "not scored"
-                why = f" ({t.reason})" if t.reason else ""
+                why = f" ({t.reason})" if t.reason and t.status != "degraded" else ""
                 quality = "quality " + ((t.quality or {}).get("status") or "not gated")
                 print(f"  {t.name}  {t.status}{why}  {duration}  {', '.join(t.devices)}  {scored}  {quality}  "
                       f"sha256 {t.sha256[:12]}…")

@@ -361,6 +361,9 @@ class LiveRig:
         gated = self.archive.set_quality(trial_id, gates.catalog_json(measured, gates.judge(measured, limits), limits))
         result.status = gated.status if status == "complete" else status
         result.quality = gated.quality
+        streams = {s.topic: s for s in measured.streams}  # the console's rates: over each stream's own window
+        result.lidar_hz = streams[topics.DEPTH].delivered_hz
+        result.uwb_hz = streams[topics.UWB_BASEBAND].delivered_hz
         return result
 
     def _score(self, trial_id: str, path: Path, conditions: TrialConditions, analyses: Sequence[Analysis]) -> dict[str, Any]:

@@ -261,8 +261,9 @@ def test_a_version_2_catalog_is_migrated_to_degraded_and_quality(tmp_path: Path)
                                                                                     "complete", None)
         degraded = {"status": "degraded", "reasons": ["depth 15.2 Hz of 30 Hz nominal (51 %)"], "streams": []}
         assert arch.set_quality(trial.id, degraded).status == "degraded"
-        assert arch.trial(trial.id).quality_reasons == degraded["reasons"]
-        assert arch.set_quality(trial.id, {"status": "ok", "reasons": []}).status == "complete"
+        assert arch.trial(trial.id).quality_reasons == degraded["reasons"] == [arch.trial(trial.id).reason]
+        cleared = arch.set_quality(trial.id, {"status": "ok", "reasons": []})
+        assert (cleared.status, cleared.reason) == ("complete", "")
         assert arch.db.execute("SELECT max(version) AS v FROM schema_version").fetchone()["v"] == 3
         assert arch.db.execute("SELECT 1 FROM sqlite_master WHERE name = 'trials_by_session'").fetchone()
 
@@ -273,6 +274,7 @@ def test_an_aborted_trial_keeps_its_status_and_gets_its_numbers(tmp_path: Path) 
         trial = arch.add_trial(session.id, _small_recording(tmp_path / "t.mcap"), status="aborted")
         gated = arch.set_quality(trial.id, {"status": "degraded", "reasons": ["UWB: no messages (17 Hz nominal)"]})
         assert gated.status == "aborted" and gated.quality_reasons == ["UWB: no messages (17 Hz nominal)"]
+        assert gated.reason == trial.reason  # why it ended early stays
 
 
 def test_sessions_show_and_verify_list_a_degraded_trial_with_its_reasons(tmp_path: Path, capsys) -> None:
