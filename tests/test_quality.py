@@ -358,3 +358,11 @@ def test_rig_run_catalogues_a_stalled_trial_degraded_exits_1_and_pooling_leaves_
     assert cli.main(["score", session, "--root", str(tmp_path), "--json", "--include-degraded"]) == 0
     assert _strict(capsys.readouterr().out)["pooled"]["trials"] == ["speed_0", "speed_10"]
     assert Archive(tmp_path).trial(degraded.id).status == "degraded"  # rescoring keeps the recording's verdict
+
+
+def test_a_file_the_rig_did_not_record_is_not_judged(tmp_path: Path, capsys) -> None:
+    path = _small_recording(tmp_path / "imported.mcap")  # depth only, no devices metadata: nothing to judge by
+    assert cli.main(["inspect", str(path), "--json"]) == 0
+    assert _strict(capsys.readouterr().out)["quality"] is None
+    assert cli.main(["inspect", str(path)]) == 0
+    assert "quality: not judged" in capsys.readouterr().out

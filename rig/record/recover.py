@@ -280,8 +280,14 @@ def read_sync_records(path: str | Path) -> dict[str, Any]:
 
 
 def _file_quality(path: Path, result: ScanResult, counters: dict[str, Any], metadata: dict[str, Any],
-                  sync: dict[str, dict[str, Any]], limits: QualityProfile | None) -> dict[str, Any]:
-    """The quality gates over the file: its messages and gaps as read, the final drop counters, the refitted clocks."""
+                  sync: dict[str, dict[str, Any]], limits: QualityProfile | None) -> dict[str, Any] | None:
+    """The quality gates over the file: its messages and gaps as read, the final drop counters, the refitted clocks.
+
+    None for a file the rig's recorder did not make (``rig simulate``, an import): it has no devices
+    metadata, so no nominal rates or device counters to judge it by.
+    """
+    if not isinstance(metadata.get("devices"), dict):
+        return None
     dropped = counters.get("dropped") if isinstance(counters.get("dropped"), dict) else {}
     devices = counters.get("devices") if isinstance(counters.get("devices"), dict) else {}
     spans, gaps = {}, {}
@@ -321,7 +327,7 @@ def inspect(path: str | Path, limits: QualityProfile | None = None) -> dict[str,
     metadata = {m.name: {k: _loads(v) for k, v in m.metadata.items()} for m in result.metadata}
     sync = sync_quality(path)
     quality = _file_quality(path, result, counters, metadata, sync, limits)
-    streams = {s["topic"]: s for s in quality["streams"]}
+    streams = {s["topic"]: s for s in quality["streams"]} if quality is not None else {}
     topics = []
     for ch in sorted(result.channels.values(), key=lambda c: c.topic):
         report = _topic_report(ch.topic, ch, result.schemas.get(ch.schema_id), result.topics[ch.topic],
@@ -368,7 +374,8 @@ def cli_inspect(args: Any) -> int:
                   f"{report['messages']} messages, {_fmt_span(report['span'])}")
     table = Table("topic", "schema", "messages", "rate Hz", "nominal Hz", "gaps", "max gap s",
                   "dropped (device / driver queue / recorder)")
-    streams = {s["topic"]: s for s in report["quality"]["streams"]}
+    quality = report["quality"]
+    streams = {s["topic"]: s for s in quality["streams"]} if quality is not None else {}
     for t in report["topics"]:
         stream = streams.get(t.topic)
         rate = f"{t.rate_hz:.2f}" if math.isfinite(t.rate_hz) else "–"
@@ -392,8 +399,10 @@ def cli_inspect(args: Any) -> int:
             sync.add_row(device, str(q["samples"]), str(q["segments"]), f"{q['rejected']} of {q['accepted'] + q['rejected']}",
                          num(q["drift_ppm"], "+.1f"), num(q["scale_ms"], ".3f"))
         console.print(sync)
-    quality = report["quality"]
-    if quality["status"] == "degraded":
+    if quality is None:
+        console.print("quality: not judged (not recorded by rig record or rig run: no devices metadata)",
+                      highlight=False)
+    elif quality["status"] == "degraded":
         console.print("[bold red]quality: degraded[/]", highlight=False)
         for reason in quality["reasons"]:
             console.print(f"  [red]degraded:[/] {escape(reason)}", highlight=False, soft_wrap=True)
