@@ -27,9 +27,9 @@ from rig.recording import RecordingWriter
 
 START_NS = 1_700_000_000_000_000_000
 RECORD_S = 4.0
-STALL_S = 0.3
+STALL_S = 0.2
 """Short stalls: the driver declares a camera lost after 0.5 s without a frame, a trial then aborts."""
-STALLS = 10
+STALLS = 15
 
 
 def _strict(text: str):
@@ -123,14 +123,17 @@ class Stalls:
     """Stall the simulated L515 ``count`` times for ``seconds`` each, each time once ``every`` frames came in
     since the last stall (the frames counted by the driver: the event, not a clock)."""
 
-    def __init__(self, count: int = STALLS, seconds: float = STALL_S, every: int = 10) -> None:
+    def __init__(self, count: int = STALLS, seconds: float = STALL_S, every: int = 6) -> None:
         self.count, self.seconds, self.every = count, seconds, every
         self.done = 0
         self._frames_at_last = -every
+        self.world = None
+        """The simulated world stalled (its L515 simulator's counters outlive the recording)."""
 
     def poll(self, session, world) -> bool:
         """One step: stall if it is time; True while stalls are left."""
         frames = session.l515.stats()["frames"]
+        self.world = world
         if self.done < self.count and frames - self._frames_at_last >= self.every:
             world.l515.stall(self.seconds)
             self.done += 1
@@ -148,7 +151,7 @@ def _record(path: Path, stalls: Stalls | None) -> tuple[int, str]:
         def started(session):
             on_started(session)
             deadline = time.monotonic() + 30.0
-            while stalls is not None and stalls.poll(session, device_set.world):
+            while stalls is not None and session.failure() is None and stalls.poll(session, device_set.world):
                 assert time.monotonic() < deadline, f"only {stalls.done} stalls within 30 s"
                 time.sleep(0.01)
 
@@ -165,19 +168,19 @@ def _record(path: Path, stalls: Stalls | None) -> tuple[int, str]:
 
 
 @pytest.fixture(scope="module")
-def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, int, str]]:
+def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, int, str, Stalls | None]]:
     folder = tmp_path_factory.mktemp("quality")
     out = {}
-    for name, stall in (("clean", None), ("stalled", Stalls())):
+    for name, stalls in (("clean", None), ("stalled", Stalls())):
         path = folder / f"{name}.mcap"
-        code, text = _record(path, stall)
-        out[name] = (path, code, text)
+        code, text = _record(path, stalls)
+        out[name] = (path, code, text, stalls)
     return out
 
 
 def test_a_stalled_l515_makes_rig_record_say_degraded_with_the_reasons_and_exit_1(recordings) -> None:
-    path, code, text = recordings["stalled"]
-    assert code == 1, text
+    path, code, text, stalls = recordings["stalled"]
+    assert code == 1 and stalls.done == STALLS, text
     assert "quality: degraded" in text
     reasons = [line.strip().removeprefix("degraded: ") for line in text.splitlines() if "degraded: " in line]
     assert any(r.startswith("depth ") and "Hz of 30 Hz nominal" in r for r in reasons), reasons
@@ -186,7 +189,7 @@ def test_a_stalled_l515_makes_rig_record_say_degraded_with_the_reasons_and_exit_
 
 
 def test_a_clean_simulated_recording_is_not_degraded(recordings) -> None:
-    path, code, text = recordings["clean"]
+    path, code, text, _ = recordings["clean"]
     assert code == 0 and "quality: ok" in text, text
     report = _strict(_inspect_json(path))
     assert report["quality"]["status"] == "ok" and report["quality"]["reasons"] == []
@@ -200,13 +203,15 @@ def _inspect_json(path: Path) -> str:
 
 
 def test_inspect_json_carries_the_verdict_and_drops_by_cause_and_strict_parses(recordings) -> None:
-    path, _, _ = recordings["stalled"]
+    path, _, _, stalls = recordings["stalled"]
     report = _strict(_inspect_json(path))
     verdict = report["quality"]
     assert verdict["status"] == "degraded" and verdict["limits"]["min_delivered_share"] == 0.9
     depth = next(s for s in verdict["streams"] if s["topic"] == "/lidar/depth")
-    stalled_frames = STALLS * STALL_S * 30
-    assert depth["drops"]["device"] >= 0.8 * stalled_frames and depth["drops"]["recorder"] == 0
+    # every frame the simulated camera did not send is a frame-number gap the driver counted as a device drop
+    lost_by_simulator = stalls.world.l515.stats.stalled
+    assert lost_by_simulator >= STALLS and depth["drops"]["device"] >= lost_by_simulator
+    assert depth["drops"]["recorder"] == 0
     assert depth["max_gap_s"] >= 0.9 * STALL_S
     assert depth["delivered_share"] < 0.9
     # the topic table's dropped column is the same number, no longer 0
@@ -218,7 +223,7 @@ def test_inspect_json_carries_the_verdict_and_drops_by_cause_and_strict_parses(r
 
 
 def test_inspect_against_a_stricter_profile_judges_a_clean_file_degraded(recordings, tmp_path: Path, capsys) -> None:
-    path, _, _ = recordings["clean"]
+    path, _, _, _ = recordings["clean"]
     strict = tmp_path / "strict.toml"
     strict.write_text("[quality]\nmax_gap_s = 0.05\n")  # 30 Hz depth has 33 ms intervals, telemetry 50 ms
     assert cli.main(["inspect", str(path), "--rig", str(strict)]) == 0
@@ -321,13 +326,13 @@ def test_pooled_statistics_leave_degraded_trials_out_unless_asked() -> None:
 @pytest.mark.slow
 def test_rig_run_catalogues_a_stalled_trial_degraded_exits_1_and_pooling_leaves_it_out(tmp_path: Path, capsys,
                                                                                          monkeypatch) -> None:
-    """Two trials of the speed protocol; the L515 stalls ten times in the second. The clean one is complete,
+    """Two trials of the speed protocol; the L515 stalls 15 times in the second. The clean one is complete,
     the stalled one degraded with its reasons (catalog, console, --json), ``rig run`` exits 1, and
     ``rig score SESSION`` pools only the clean one unless ``--include-degraded``."""
     from rig import run_cli
     from rig.run import RunHooks, run_protocol
 
-    stalls = Stalls(count=10, every=15)
+    stalls = Stalls(count=STALLS, every=15)
 
     def stall(trial, waited_s: float) -> None:  # called every 0.25 s of the trial's wait
         if trial.conditions.name == "speed_10" and waited_s >= 3.0:
@@ -349,7 +354,7 @@ def test_rig_run_catalogues_a_stalled_trial_degraded_exits_1_and_pooling_leaves_
     assert degraded.status == "degraded"
     assert any(r.startswith("depth: ") and "frames dropped" in r for r in degraded.quality_reasons), degraded.quality
     depth = next(s for s in degraded.quality["streams"] if s["topic"] == "/lidar/depth")
-    assert depth["drops"]["device"] >= 0.8 * stalls.count * STALL_S * 30
+    assert depth["drops"]["device"] >= stalls.world.l515.stats.stalled >= STALLS
     session = result["session_id"]
 
     assert cli.main(["score", session, "--root", str(tmp_path), "--json"]) == 0
