@@ -278,7 +278,9 @@ class Archive:
         if self.root.exists() and not self.root.is_dir():
             raise RigError(f"{self.root}: is a file, not an archive folder (--root names the folder)")
         if not create and not self.catalog_path.is_file():
-            raise RigError(f"{self.root}: no archive here (no {CATALOG_NAME}); check --root or $RIG_RECORDINGS")
+            nested = sorted(p.parent for p in self.root.glob(f"*/{CATALOG_NAME}")) if self.root.is_dir() else []
+            hint = f"; archives inside it: {', '.join(f'--root {p}' for p in nested)}" if nested else ""
+            raise RigError(f"{self.root}: no archive here (no {CATALOG_NAME}); check --root or $RIG_RECORDINGS{hint}")
         try:
             self.root.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

@@ -133,3 +133,17 @@ def test_exit_codes_are_in_the_help_and_the_readme() -> None:
     for code in ("0", "1", "2", "130"):
         assert re.search(rf"^\s+{code}\s", text, re.M), code
         assert re.search(rf"^\| `{code}` \|", readme, re.M), code
+
+
+def test_sessions_list_after_the_demo_points_at_the_demo_archive(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("RIG_RECORDINGS", raising=False)
+    monkeypatch.delenv("RIG_PROFILE", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))  # no user profile naming another archive
+    with Archive(tmp_path / "recordings" / "demo") as archive:
+        archive.create_session("P01", "speed")
+    assert cli.main(["sessions", "list"]) == 2
+    assert "archives inside it: --root recordings/demo" in capsys.readouterr().err
+    assert not (tmp_path / "recordings" / "catalog.sqlite").exists()
+    assert cli.main(["sessions", "list", "--root", "recordings/demo"]) == 0
+    assert "P01" in capsys.readouterr().out
