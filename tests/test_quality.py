@@ -340,13 +340,14 @@ def test_rig_run_catalogues_a_stalled_trial_degraded_exits_1_and_pooling_leaves_
 
     monkeypatch.setattr(run_cli, "run_protocol", functools.partial(run_protocol, hooks=RunHooks(on_tick=stall)))
     code = cli.main(["run", "speed", "--participant", "P07", "--sim", "--yes", "--root", str(tmp_path), "--json",
-                     "--set", "trial_s=21", "--set", "countdown_s=2", "--set", "speeds_cm_s=0,10"])
-    out = capsys.readouterr().out
-    assert code == 1 and stalls.done == stalls.count, out
-    result = _strict(out[out.index('{"session_id"'):])
+                     "--set", "trial_s=21", "--set", "countdown_s=2", "--set", "speeds_m_s=0,0.1"])
+    captured = capsys.readouterr()
+    out, err = captured.out, captured.err  # --json: the one JSON object on stdout, the console on stderr
+    assert code == 1 and stalls.done == stalls.count, out + err
+    result = _strict(out)
     statuses = {t["name"]: t["status"] for t in result["trials"]}
     assert statuses == {"speed_0": "complete", "speed_10": "degraded"}, result
-    assert "degraded: depth " in out and "Hz of 30 Hz nominal" in out  # the console's line under the trial
+    assert "degraded: depth" in err and "frames dropped" in err  # the console's lines under the trial
     archive = Archive(tmp_path)
     trials = {t.name: t for t in archive.trials()}
     clean, degraded = trials["speed_0"], trials["speed_10"]
