@@ -281,14 +281,25 @@ def _add_resync(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_report(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("report", help="a session's figures and tables (the paper's Fig. 6–8, 10–12, Table I) as PNGs and one HTML page")
+    p = sub.add_parser("report", help="a session's results as one self-contained HTML page, with its PNGs, CSVs and JSON",
+                       description="Per trial: MICP next to the ICP-only and direct-RoI baselines against the UWB "
+                                   "reference (mm, with the simulator's truth where recorded) and the translations "
+                                   "with the base's odometry. Per session, only what its trials' conditions make "
+                                   "meaningful: error against speed or distance where the trials vary it, per "
+                                   "participant where there are several, a Bland-Altman of non-overlapping windows, "
+                                   "Table I where trials carry segmentation scores.")
     p.add_argument("session", help="a session id in the archive")
     p.add_argument("--root", default=None, help="archive root (default: $RIG_RECORDINGS or ./recordings)")
     p.add_argument("-o", "--output", default=None, help="report folder (default: <session folder>/report)")
     p.add_argument("--truth-masks", action="store_true", help="use the simulator's masks instead of segmentation")
-    p.add_argument("--window", type=float, default=None, help="rate window, s (default 20, as rig score)")
+    p.add_argument("--window", type=float, default=None,
+                   help="rate window, s (default 20, as rig score; also the Bland-Altman's non-overlapping window)")
     p.add_argument("--hop", type=float, default=None, help="rate window hop, s (default 2, as rig score)")
     p.add_argument("--refresh", action="store_true", help="recompute the cached series instead of reusing them")
+    p.add_argument("--include-degraded", action="store_true",
+                   help="pool degraded trials too (default: drawn and marked, left out of pooled numbers)")
+    p.add_argument("--force", action="store_true",
+                   help="replace files in the report folder that an earlier report did not write")
 
     def run(args: argparse.Namespace) -> int:
         from rig.report import run_report

@@ -1,24 +1,34 @@
-"""The report's figures, one function each, named after the paper's figures; drawn with matplotlib.
+"""The report's figures, one function each; drawn with matplotlib, returned as PNG bytes.
 
-Each function takes the trials' entries (:class:`rig.report.trials.TrialEntry`), writes one PNG and
-returns its path (None where nothing can be drawn). matplotlib is imported on first use, so that
-`rig --help` stays fast.
+Per trial: respiration by each method against the UWB reference (and the simulator's truth) in mm,
+and the ICP/MICP translations with the base's odometry. Per session, only what the pooled trials'
+conditions make meaningful (:mod:`rig.report.pooled`): error against speed, against distance,
+per participant, and the Bland–Altman of non-overlapping windows. Every series drawn is also
+registered in a :class:`rig.report.data.PlotData`, so the CSV/JSON hold exactly what is plotted.
+
+matplotlib is imported on first use, so that ``rig --help`` stays fast; figures use the Agg canvas
+without pyplot's global state (safe in any thread).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+import io
 from typing import Any
 
 import numpy as np
 
+from rig.report.data import PlotData
+from rig.report.pooled import Pooled
+from rig.report.series import METHODS, TargetSeries
 from rig.report.trials import TrialEntry, fmt
 
 DPI = 110
+METHOD_COLOURS = {"micp": "tab:blue", "icp_only": "tab:orange", "direct_roi": "tab:green"}
+UWB_COLOUR, TRUTH_COLOUR, ODOMETRY_COLOUR = "tab:gray", "tab:red", "black"
+TIME_AXIS = ("time", "s")
 
 
 def _figure(width_in: float, height_in: float) -> Any:
-    """A figure on the Agg canvas, without pyplot's global state (safe in any process or thread)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -27,204 +37,258 @@ def _figure(width_in: float, height_in: float) -> Any:
     return figure
 
 
-def _normalised(x: np.ndarray) -> np.ndarray:
-    spread = float(np.std(x))
-    return (x - np.mean(x)) / spread if spread > 0 else x - np.mean(x)
+def _png(fig: Any) -> bytes:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    return buffer.getvalue()
 
 
-def _legend_and_grid(ax: Any) -> None:
-    """A panel of a time-series figure: its legend top right, a light grid."""
-    ax.legend(loc="upper right", fontsize=8)
+def _legend(ax: Any, *others: Any, loc: str = "upper right") -> None:
+    """One legend for an axis and its twins, a light grid."""
+    handles, labels = ax.get_legend_handles_labels()
+    for other in others:
+        h, lab = other.get_legend_handles_labels()
+        handles, labels = handles + h, labels + lab
+    ax.legend(handles, labels, loc=loc, fontsize=7.5, framealpha=0.85)
     ax.grid(alpha=0.3)
 
 
-def _save_over_time(fig: Any, axes: Any, title: str, path: Path) -> Path:
-    """Finish a figure of panels over one time axis: label it below the last panel, title, write."""
-    axes[-1].set_xlabel("time since the first depth frame (s)")
-    fig.suptitle(title, fontsize=11)
-    fig.savefig(path)
-    return path
+def _status_mark(entry: TrialEntry) -> str:
+    return "  [DEGRADED: left out of pooled statistics]" if entry.degraded else ""
 
 
-def fig8_waveform(entry: TrialEntry, path: Path) -> Path:
-    """Fig. 8/12: both band-passed signals normalised, the LiDAR shifted by the measured lag."""
-    assert entry.series is not None and entry.series.pairs
-    pairs = entry.series.pairs
-    fig = _figure(10, 2.8 * len(pairs) + 0.6)
-    axes = fig.subplots(len(pairs), 1, squeeze=False)[:, 0]
-    for ax, pair in zip(axes, pairs):
-        scores = next((p for p in entry.pairs if p.get("lidar_target") == pair.lidar_target), pair.metrics)
-        lag = pair.metrics.get("lag_s")
-        lag = float(lag) if lag is not None and np.isfinite(lag) else 0.0
-        ax.plot(pair.grid_t_s, _normalised(pair.uwb_m), color="tab:gray", lw=1.6,
-                label=f"UWB reference, {fmt(scores.get('uwb_rate_bpm'))} bpm")
-        ax.plot(pair.grid_t_s - lag, _normalised(pair.lidar_m), color="tab:blue", lw=1.2,
-                label=f"LiDAR (MICP), {fmt(scores.get('lidar_rate_bpm'))} bpm, shifted {-lag:+.2f} s")
-        ax.set_ylabel("normalised amplitude (z-score)")
-        ax.set_title(f"LiDAR target {pair.lidar_target} ↔ UWB reflector {pair.uwb_target} at "
-                     f"{fmt(pair.metrics.get('uwb_range_m'))} m: waveform r = {fmt(scores.get('waveform_r'), 3)}, "
-                     f"lag {fmt(scores.get('lag_s'), 2)} s", fontsize=9)
-        _legend_and_grid(ax)
-    return _save_over_time(fig, axes, f"Respiration, LiDAR vs UWB — {entry.title()}", path)
+def respiration_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
+    """Per target, one panel per method: its band-passed respiration (left axis, mm) against the UWB
+    chest displacement and, in simulations, the true chest motion (right axis, mm).
 
-
-def fig6_translations(entry: TrialEntry, path: Path) -> Path:
-    """Fig. 6–8: oo' along z from ICP and MICP (mm) and their difference, per target."""
-    assert entry.series is not None and entry.series.targets
+    The signals are drawn on the recording's timeline, not shifted: the LiDAR–UWB lag measured by
+    cross-correlation is stated in the panel's title, so a reader sees it and its size.
+    """
+    assert entry.series is not None
     targets = entry.series.targets
-    fig = _figure(10, 4.6 * len(targets) + 0.4)
-    axes = fig.subplots(2 * len(targets), 1, squeeze=False)[:, 0]
-    for k, target in enumerate(targets):
-        top, bottom = axes[2 * k], axes[2 * k + 1]
-        top.plot(target.t_s, target.icp_z_m * 1e3, color="tab:orange", lw=1.3, label="ICP oo'·z")
-        top.plot(target.t_s, target.micp_z_m * 1e3, color="tab:green", lw=1.0, ls="--", label="MICP oo'·z (RoI weight 0.2)")
-        top.set_ylabel("translation z (mm)")
-        top.set_title(f"target {target.target}: ICP and MICP translation along the optical axis", fontsize=9)
-        _legend_and_grid(top)
-        bottom.plot(target.t_s, (target.icp_z_m - target.micp_z_m) * 1e3, color="tab:purple", lw=0.9, alpha=0.6,
-                    label="ICP − MICP, raw")
-        bottom.plot(target.respiration_t_s, target.respiration_m * 1e3, color="black", lw=1.3,
-                    label="ICP − MICP, band-passed y(t)")
-        bottom.set_ylabel("difference (mm)")
-        bottom.set_title(f"target {target.target}: respiration y(t) (eq. 4, signed)", fontsize=9)
-        _legend_and_grid(bottom)
-    return _save_over_time(fig, axes, f"Device motion elimination — {entry.title()}", path)
+    pairs = {p.lidar_target: p for p in entry.series.pairs}
+    rows = [(t, key, label) for t in targets for key, label in METHODS if key in t.signals]
+    fig = _figure(10.5, 2.35 * len(rows) + 0.7)
+    axes = fig.subplots(len(rows), 1, squeeze=False, sharex=True)[:, 0]
+    for ax, (target, key, label) in zip(axes, rows):
+        t, y = target.signals[key]
+        pair = pairs.get(target.target)
+        metrics = pair.methods.get(key, {}) if pair else {}
+        scored = next((p for p in entry.pairs if p.get("lidar_target") == target.target), {}) if key == "micp" else {}
+        metrics = {**metrics, **{k: v for k, v in scored.items() if v is not None}}
+        panel = f"target {target.target}: {label}"
+        ax.plot(t, y * 1e3, color=METHOD_COLOURS[key], lw=1.3,
+                label=f"{label}: {fmt(metrics.get('lidar_rate_bpm', target.rates_bpm.get(key)))} bpm")
+        data.add(name, panel, label, "t", "s", "respiration", "mm", t, y * 1e3)
+        ax.set_ylabel(f"{'y(t)' if key == 'micp' else label} (mm)", color=METHOD_COLOURS[key], fontsize=8.5)
+        reference = ax.twinx()
+        if pair is not None:
+            reference.plot(pair.grid_t_s, pair.uwb_m * 1e3, color=UWB_COLOUR, lw=1.0, alpha=0.9,
+                           label=f"UWB chest displacement: {fmt(metrics.get('uwb_rate_bpm'))} bpm")
+            data.add(name, panel, "UWB chest displacement", "t", "s", "displacement", "mm", pair.grid_t_s,
+                     pair.uwb_m * 1e3)
+        if target.truth_m.size:
+            reference.plot(target.truth_t_s, target.truth_m * 1e3, color=TRUTH_COLOUR, lw=0.9, ls="--",
+                           label=f"simulator truth ({target.truth_name}): {fmt(target.truth_rate_bpm)} bpm")
+            data.add(name, panel, f"simulator truth {target.truth_name}", "t", "s", "chest displacement", "mm",
+                     target.truth_t_s, target.truth_m * 1e3)
+        if pair is not None or target.truth_m.size:
+            reference.set_ylabel("reference (mm)", color=UWB_COLOUR, fontsize=8.5)
+        else:
+            reference.set_axis_off()
+        if pair is not None:
+            lag = metrics.get("lag_s")
+            ax.set_title(f"{panel}: rate error {fmt(metrics.get('rate_error_bpm'), 2)} bpm (mean |Δ| over windows), "
+                         f"waveform r {fmt(metrics.get('waveform_r'), 2)} at lag {fmt(lag, 2)} s "
+                         f"({'LiDAR later' if (lag or 0) > 0 else 'LiDAR earlier'})", fontsize=9)
+        else:
+            ax.set_title(f"{panel} (no UWB reference: {entry.series.uwb_problem or 'not paired'})", fontsize=9)
+        _legend(ax, reference)
+    axes[-1].set_xlabel("time since the first depth frame (s)")
+    fig.suptitle(f"Respiration by method — {entry.title()}{_status_mark(entry)}", fontsize=11,
+                 color="tab:red" if entry.degraded else "black")
+    return _png(fig)
 
 
-def _scored_pairs(entries: list[TrialEntry]) -> list[tuple[TrialEntry, dict[str, Any]]]:
-    """(entry, pair) with a finite rate error, from plottable trials only."""
-    return [(e, p) for e in entries if e.plottable for p in e.pairs
-            if p.get("rate_error_bpm") is not None and np.isfinite(p["rate_error_bpm"])]
-
-
-def fig10_error_by_participant(entries: list[TrialEntry], path: Path, session_title: str) -> Path | None:
-    """Fig. 10: mean rate error and relative error per participant (bars per LiDAR sensor, SD whiskers)."""
-    pairs = _scored_pairs(entries)
-    if not pairs:
+def _odometry_on(target: TargetSeries, entry: TrialEntry) -> np.ndarray | None:
+    odometry = entry.series.odometry if entry.series else None
+    if odometry is None or odometry.t_s.size < 2:
         return None
-    people = sorted({e.pair_label(p) for e, p in pairs})
-    sensors = sorted({e.sensor or "LiDAR" for e, _ in pairs})
-    fig = _figure(max(6.5, 1.3 * len(people) * len(sensors) + 3), 4.5)
+    return np.interp(target.t_s, odometry.t_s, odometry.z_m)
+
+
+def translations_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
+    """Per target: ICP and MICP z translations with the base's odometry (mm); each translation minus the
+    odometry (what the registration adds to the device's own motion); ICP − MICP on its own scale."""
+    assert entry.series is not None and entry.series.targets
+    odometry = entry.series.odometry
+    per_target = 3 if odometry is not None else 2
+    fig = _figure(10.5, 2.5 * per_target * len(entry.series.targets) + 0.7)
+    axes = fig.subplots(per_target * len(entry.series.targets), 1, squeeze=False, sharex=True)[:, 0]
+    for k, target in enumerate(entry.series.targets):
+        panels = list(axes[per_target * k: per_target * (k + 1)])
+        top = panels[0]
+        panel = f"target {target.target}: translations along the optical axis"
+        for label, values, style in (("ICP oo'·z", target.icp_z_m, dict(color="tab:orange", lw=1.6)),
+                                     ("MICP oo'·z (RoI weight 0.2)", target.micp_z_m,
+                                      dict(color="tab:blue", lw=1.0, ls="--"))):
+            top.plot(target.t_s, values * 1e3, label=label, **style)
+            data.add(name, panel, label, "t", "s", "translation z", "mm", target.t_s, values * 1e3)
+        if odometry is not None:
+            top.plot(odometry.t_s, odometry.z_m * 1e3, color=ODOMETRY_COLOUR, lw=0.8, ls=":",
+                     label=f"base odometry ({odometry.source})")
+            data.add(name, panel, f"base odometry {odometry.source}", "t", "s", "displacement z", "mm",
+                     odometry.t_s, odometry.z_m * 1e3)
+        top.set_ylabel("z (mm)")
+        top.set_title(f"{panel}: the device's motion dominates both (they differ by a few mm)", fontsize=9)
+        _legend(top)
+        if odometry is not None:
+            middle = panels[1]
+            z_odo = _odometry_on(target, entry)
+            panel = f"target {target.target}: translation minus odometry"
+            for label, values, colour in (("ICP − odometry", target.icp_z_m, "tab:orange"),
+                                          ("MICP − odometry", target.micp_z_m, "tab:blue")):
+                residual = (values - z_odo) * 1e3
+                middle.plot(target.t_s, residual, color=colour, lw=1.0, label=label)
+                data.add(name, panel, label, "t", "s", "residual z", "mm", target.t_s, residual)
+            middle.set_ylabel("residual (mm)")
+            middle.set_title(f"{panel}: breathing and odometry error, on a mm scale", fontsize=9)
+            _legend(middle)
+        bottom = panels[-1]
+        panel = f"target {target.target}: ICP − MICP"
+        raw = (target.icp_z_m - target.micp_z_m) * 1e3
+        bottom.plot(target.t_s, raw, color="tab:purple", lw=0.9, alpha=0.6, label="ICP − MICP, per frame")
+        data.add(name, panel, "ICP − MICP per frame", "t", "s", "difference", "mm", target.t_s, raw)
+        t_y, y = target.signals["micp"]
+        bottom.plot(t_y, y * 1e3, color="black", lw=1.3, label="band-passed y(t) (eq. 4, signed)")
+        data.add(name, panel, "band-passed y(t)", "t", "s", "difference", "mm", t_y, y * 1e3)
+        bottom.set_ylabel("difference (mm)")
+        bottom.set_title(f"{panel}: the respiration signal, on its own scale", fontsize=9)
+        _legend(bottom)
+    axes[-1].set_xlabel("time since the first depth frame (s)")
+    fig.suptitle(f"Device motion elimination — {entry.title()}{_status_mark(entry)}", fontsize=11,
+                 color="tab:red" if entry.degraded else "black")
+    return _png(fig)
+
+
+CONDITION_AXES = {"speed_m_s": ("device speed", "cm/s", 100.0), "distance_m": ("distance to the participant", "m", 1.0)}
+
+
+def error_vs_condition(pooled: Pooled, attribute: str, name: str, session_title: str, data: PlotData) -> bytes:
+    """Fig. 11 with the baselines: each method's rate error and relative error against one varied condition.
+
+    One line per method through the mean over the pooled pairs at each value; each pair is a dot.
+    """
+    axis_name, unit, scale = CONDITION_AXES[attribute]
+    fig = _figure(11, 4.4)
     axes = fig.subplots(1, 2)
-    metrics = (("rate_error_bpm", "respiration rate error (bpm), mean ± SD", "(a) rate error, LiDAR vs UWB"),
-               ("relative_error_pct", "relative error (%), mean ± SD", "(b) relative error, LiDAR vs UWB"))
-    width = 0.8 / len(sensors)
+    for ax, (key, ylabel, title) in zip(axes, (
+            ("rate_error_bpm", "rate error (bpm)", "(a) rate error: mean |method − UWB| over windows"),
+            ("relative_error_pct", "relative error (%)", "(b) relative error: mean |method − UWB| / UWB"))):
+        for method, label in METHODS:
+            scores = [s for s in pooled.scores if s.method == method and getattr(s, attribute) is not None]
+            if not scores:
+                continue
+            xs = np.array([getattr(s, attribute) * scale for s in scores])
+            ys = np.array([getattr(s, key) for s in scores])
+            ax.scatter(xs, ys, color=METHOD_COLOURS[method], s=14, alpha=0.5)
+            values = sorted(set(xs.tolist()))
+            means = [float(np.nanmean(ys[xs == v])) for v in values]
+            ax.plot(values, means, color=METHOD_COLOURS[method], marker="o", lw=1.5, label=label)
+            data.add(name, title, f"{label} per pair", axis_name, unit, ylabel.split(" (")[0],
+                     "bpm" if key == "rate_error_bpm" else "%", xs, ys)
+            data.add(name, title, f"{label} mean", axis_name, unit, ylabel.split(" (")[0],
+                     "bpm" if key == "rate_error_bpm" else "%", values, means)
+        if key == "relative_error_pct":
+            ax.axhline(5.0, color="tab:red", ls=":", lw=1, label="5 % (paper's bound)")
+        ax.set_xticks(sorted({v * scale for v in pooled.varied[attribute]}))
+        ax.set_xlabel(f"{axis_name} ({unit})")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title, fontsize=9.5)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    fig.legend(*axes[1].get_legend_handles_labels(), loc="outside lower center", ncols=4, fontsize=8.5)
+    fig.suptitle(f"Rate error against {axis_name}, MICP and the baselines — {session_title} "
+                 f"({len(pooled.counted)} trials pooled)", fontsize=11)
+    return _png(fig)
+
+
+def error_by_person(pooled: Pooled, name: str, session_title: str, data: PlotData) -> bytes:
+    """Fig. 10 with the baselines: mean rate error and relative error per participant (SD whiskers)."""
+    people = pooled.people
+    fig = _figure(max(7.0, 1.6 * len(people) + 4), 4.6)
+    axes = fig.subplots(1, 2)
+    width = 0.8 / len(METHODS)
     x = np.arange(len(people))
-    for ax, (key, ylabel, title) in zip(axes, metrics):
-        for s, sensor in enumerate(sensors):
-            values = [[p[key] for e, p in pairs if e.pair_label(p) == person and (e.sensor or "LiDAR") == sensor
-                       and p.get(key) is not None] for person in people]
-            means = [float(np.mean(v)) if v else np.nan for v in values]
-            spread = [float(np.std(v)) if len(v) > 1 else 0.0 for v in values]
-            bars = ax.bar(x + (s - (len(sensors) - 1) / 2) * width, means, width, yerr=spread, capsize=3,
-                          label=f"{sensor} (n = {sum(len(v) for v in values)} trial pairs)")
-            ax.bar_label(bars, labels=[fmt(m, 2) for m in means], label_type="center", fontsize=8, color="white")
+    for ax, (key, ylabel, title) in zip(axes, (
+            ("rate_error_bpm", "rate error (bpm), mean ± SD", "(a) rate error: mean |method − UWB| over windows"),
+            ("relative_error_pct", "relative error (%), mean ± SD", "(b) relative error"))):
+        for m, (method, label) in enumerate(METHODS):
+            values = [[getattr(s, key) for s in pooled.scores if s.method == method and s.person == person]
+                      for person in people]
+            means = [float(np.nanmean(v)) if v else np.nan for v in values]
+            spread = [float(np.nanstd(v, ddof=1)) if len(v) > 1 else 0.0 for v in values]
+            ax.bar(x + (m - (len(METHODS) - 1) / 2) * width, means, width, yerr=spread, capsize=3,
+                   color=METHOD_COLOURS[method], label=label)
+            data.add(name, title, f"{label} mean", "participant", "", key, "bpm" if "bpm" in key else "%",
+                     people, means)
+            data.add(name, title, f"{label} SD", "participant", "", key, "bpm" if "bpm" in key else "%",
+                     people, spread)
         if key == "relative_error_pct":
             ax.axhline(5.0, color="tab:red", ls=":", lw=1, label="5 % (paper's bound)")
         ax.set_xticks(x, people)
         ax.set_xlabel("participant")
         ax.set_ylabel(ylabel)
-        ax.set_title(title, fontsize=10)
+        ax.set_title(title, fontsize=9.5)
         ax.grid(axis="y", alpha=0.3)
-    # One legend below both panels: inside, it hides the bars.
-    fig.legend(*axes[1].get_legend_handles_labels(), loc="outside lower center", ncols=len(sensors) + 1, fontsize=8)
-    fig.suptitle(f"Overall performance — {session_title}", fontsize=11)
-    fig.savefig(path)
-    return path
+    fig.legend(*axes[1].get_legend_handles_labels(), loc="outside lower center", ncols=4, fontsize=8.5)
+    fig.suptitle(f"Rate error per participant — {session_title}", fontsize=11)
+    return _png(fig)
 
 
-def fig11_error_vs_distance_speed(entries: list[TrialEntry], path: Path, session_title: str) -> Path | None:
-    """Fig. 11: rate error against distance (a) and speed (b); one line per participant."""
-    pairs = _scored_pairs(entries)
-    if not pairs:
-        return None
-    fig = _figure(11, 4.2)
-    axes = fig.subplots(1, 2)
-    panels = (("distance_m", 1.0, "distance to the participant (m)", "(a) distance"),
-              ("speed_m_s", 100.0, "device speed (cm/s)", "(b) speed"))
-    for ax, (attribute, scale, xlabel, title) in zip(axes, panels):
-        drawn = False
-        for person in sorted({e.pair_label(p) for e, p in pairs}):
-            by_x: dict[float, list[float]] = {}
-            for e, p in pairs:
-                value = getattr(e, attribute)
-                if e.pair_label(p) == person and value is not None:
-                    by_x.setdefault(value * scale, []).append(p["rate_error_bpm"])
-            if by_x:
-                xs = sorted(by_x)
-                ax.plot(xs, [np.mean(by_x[v]) for v in xs], marker="o", label=person)
-                drawn = True
-        if not drawn:
-            ax.text(0.5, 0.5, f"no trial records its {attribute}", ha="center", va="center", transform=ax.transAxes)
-        else:
-            ax.legend(title="participant", fontsize=8)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel("respiration rate error (bpm)")
-        ax.set_title(title, fontsize=10)
-        ax.set_ylim(bottom=0)
-        ax.grid(alpha=0.3)
-    fig.suptitle(f"Impact of distance and speed — {session_title}", fontsize=11)
-    fig.savefig(path)
-    return path
-
-
-def bland_altman_points(entries: list[TrialEntry]) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(trial label, LiDAR bpm, UWB bpm) of every plottable pair's rate windows."""
-    out = []
-    for e in entries:
-        if not e.plottable:
-            continue
-        for p in e.pairs:
-            lidar = np.asarray([np.nan if v is None else v for v in p.get("lidar_window_bpm") or []], float)
-            uwb = np.asarray([np.nan if v is None else v for v in p.get("uwb_window_bpm") or []], float)
-            if lidar.size and lidar.size == uwb.size:
-                ok = np.isfinite(lidar) & np.isfinite(uwb)
-                if ok.any():
-                    label = e.trial.name + (f"/T{p['lidar_target']}" if len(e.pairs) > 1 else "")
-                    out.append((label, lidar[ok], uwb[ok]))
-    return out
-
-
-def bland_altman_plot(entries: list[TrialEntry], path: Path, session_title: str) -> tuple[Path, dict[str, float]] | None:
-    """Difference against mean of the windowed rate pairs of all trials, bias and 95 % limits drawn."""
-    from rig.score import bland_altman
-
-    points = bland_altman_points(entries)
-    if not points:
-        return None
-    lidar = np.concatenate([p[1] for p in points])
-    uwb = np.concatenate([p[2] for p in points])
-    bias, low, high = bland_altman(lidar, uwb)
-    fig = _figure(7.5, 5)
+def bland_altman_figure(pooled: Pooled, name: str, session_title: str, data: PlotData) -> bytes:
+    """MICP − UWB against their mean over non-overlapping windows, bias and 95 % limits drawn."""
+    ba = pooled.bland_altman
+    assert ba is not None
+    lidar, uwb = np.asarray(ba.lidar_bpm), np.asarray(ba.uwb_bpm)
+    labels = np.asarray(ba.labels)
+    fig = _figure(8, 5.2)
     ax = fig.subplots()
-    for label, l_bpm, u_bpm in points:
-        ax.scatter((l_bpm + u_bpm) / 2, l_bpm - u_bpm, s=22, alpha=0.8, label=f"{label} ({l_bpm.size} windows)")
-    ax.axhline(bias, color="black", lw=1.2, label=f"bias {bias:+.3f} bpm")
-    if np.isfinite(low):
-        for level, name in ((low, "−1.96 SD"), (high, "+1.96 SD")):
-            ax.axhline(level, color="tab:red", ls="--", lw=1, label=f"{name}: {level:+.3f} bpm")
+    for trial in ba.trials:
+        pick = labels == trial
+        mean, diff = (lidar[pick] + uwb[pick]) / 2, lidar[pick] - uwb[pick]
+        ax.scatter(mean, diff, s=26, alpha=0.85, label=f"{trial} ({int(pick.sum())} windows)")
+        data.add(name, "Bland–Altman", trial, "mean of LiDAR and UWB rate", "bpm", "LiDAR − UWB rate", "bpm",
+                 mean, diff)
+    ax.axhline(ba.bias_bpm, color="black", lw=1.2, label=f"bias {ba.bias_bpm:+.3f} bpm")
+    lines = [("bias", ba.bias_bpm)]
+    if np.isfinite(ba.loa_low_bpm):
+        for level, label in ((ba.loa_low_bpm, "bias − 1.96 SD"), (ba.loa_high_bpm, "bias + 1.96 SD")):
+            ax.axhline(level, color="tab:red", ls="--", lw=1, label=f"{label}: {level:+.3f} bpm")
+            lines.append((label, level))
+    data.add(name, "Bland–Altman", "bias and limits of agreement", "line", "", "LiDAR − UWB rate", "bpm",
+             [label for label, _ in lines], [v for _, v in lines])
     ax.axhline(0, color="tab:gray", lw=0.6)
-    ax.set_xlabel("mean of LiDAR and UWB rate (bpm)")
+    ax.set_xlabel("mean of LiDAR (MICP) and UWB rate (bpm)")
     ax.set_ylabel("LiDAR − UWB rate (bpm)")
-    ax.set_title(f"Bland–Altman, {lidar.size} rate windows — {session_title}", fontsize=10)
-    ax.legend(fontsize=7, loc="best")
+    ax.set_title(f"Bland–Altman, MICP vs UWB: {ba.windows} non-overlapping {ba.window_s:g} s windows from "
+                 f"{len(ba.trials)} trials — {session_title}", fontsize=9.5)
+    ax.legend(fontsize=7.5, loc="best")
     ax.grid(alpha=0.3)
-    fig.savefig(path)
-    return path, {"bias_bpm": bias, "loa_low_bpm": low, "loa_high_bpm": high, "windows": int(lidar.size)}
+    return _png(fig)
 
 
 SEGMENTATION_HEADER = ["Distance (m)", "Details Lost (%) raw", "Details Lost (%) CLAHE", "Environment (%) raw",
                        "Environment (%) CLAHE", "Rel. error < 5 % raw", "Rel. error < 5 % CLAHE"]
 
 
-def table1_segmentation(rows: list[list[str]], path: Path, session_title: str) -> Path:
+def table1_segmentation(rows: list[list[str]], session_title: str) -> bytes:
     """Table I as an image (the same cells as the HTML table)."""
     fig = _figure(10, 0.4 * len(rows) + 1.1)
     ax = fig.subplots()
     ax.axis("off")
     header = [h.replace(" raw", "\nraw").replace(" CLAHE", "\nCLAHE") for h in SEGMENTATION_HEADER]
-    # DejaVu Sans (matplotlib's default) has ✓ and ✗.
-    table = ax.table(cellText=rows, colLabels=header, loc="center", cellLoc="center")
+    table = ax.table(cellText=rows, colLabels=header, loc="center", cellLoc="center")  # DejaVu Sans has ✓ ✗
     table.auto_set_font_size(False)
     table.set_fontsize(9)
     table.scale(1, 1.6)
@@ -233,5 +297,4 @@ def table1_segmentation(rows: list[list[str]], path: Path, session_title: str) -
             cell.set_facecolor("#e8e8e8")
             cell.set_height(cell.get_height() * 1.6)
     ax.set_title(f"Table I: segmentation of raw and CLAHE-enhanced depth — {session_title}", fontsize=10)
-    fig.savefig(path)
-    return path
+    return _png(fig)

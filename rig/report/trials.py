@@ -1,12 +1,15 @@
-"""What a report says about each trial: its conditions, its scores (catalog first), its Table I entry.
+"""What a report says about each trial: its conditions, its status, its scores (catalog first), its Table I entry.
 
 The scores come from the catalog, then ``<trial>.score.json``'s windows, else the computed series
 (:mod:`rig.report.series`); aborted or unreadable trials keep an entry with why they are left out.
+A ``degraded`` trial (the data-quality gates' verdict) is analysed and drawn, marked as such, and
+left out of pooled statistics unless the report is asked to include it.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,6 +28,15 @@ SEGMENTATION_METHODS = (("raw", "Raw depth"), ("clahe", "CLAHE"))
 SEGMENTATION_FIELDS = ("details_lost_pct", "environment_pct", "rel_err_below_5pct")
 SPEED_KEYS = ("speed_m_s", "speed")
 DISTANCE_KEYS = ("distance_m", "distance")
+LEFT_OUT_STATUSES = ("aborted", "recording", "interrupted")
+"""Trials whose recording is incomplete by definition: listed, never analysed."""
+DEGRADED = "degraded"
+
+
+def natural_key(name: str) -> tuple[Any, ...]:
+    """``speed_5`` before ``speed_10``: digit runs compare as numbers, the rest as case-folded text."""
+    return tuple((0, int(part), "") if part.isdigit() else (1, 0, part.casefold())
+                 for part in re.split(r"(\d+)", name) if part)
 
 
 @dataclass
@@ -43,11 +55,27 @@ class TrialEntry:
     notes: list[str] = field(default_factory=list)
     software: str | None = None
     segmentation: dict[str, Any] | None = None
+    conditions: dict[str, Any] = field(default_factory=dict)
+    """Session conditions overridden by the trial's, as recorded."""
 
     @property
     def plottable(self) -> bool:
         """Aborted trials (incomplete by definition) and unanalysed ones stay out of every plot."""
-        return self.trial.status != "aborted" and self.series is not None
+        return self.trial.status not in LEFT_OUT_STATUSES and self.series is not None
+
+    @property
+    def degraded(self) -> bool:
+        return self.trial.status == DEGRADED
+
+    @property
+    def quality(self) -> dict[str, Any] | None:
+        """The data-quality gates' measured numbers (absent in archives from before the gates)."""
+        value = getattr(self.trial, "quality", None)
+        return value if isinstance(value, dict) and value else None
+
+    def pooled(self, include_degraded: bool) -> bool:
+        """Whether this trial counts in the session's pooled statistics and figures."""
+        return self.plottable and (include_degraded or not self.degraded)
 
     def conditions_text(self) -> str:
         parts = []
@@ -63,8 +91,14 @@ class TrialEntry:
         return f"{self.participant} · {self.protocol} · {self.trial.name} ({self.conditions_text()})"
 
     def pair_label(self, pair: dict[str, Any]) -> str:
-        """Participant, with the LiDAR target where a trial has several people."""
-        return self.participant if len(self.pairs) < 2 else f"{self.participant}/T{pair['lidar_target']}"
+        """Participant, with the LiDAR target where a trial has several people (the simulator's
+        pseudonym for that target where the recording has truth)."""
+        if len(self.pairs) < 2:
+            return self.participant
+        target = pair.get("lidar_target")
+        named = next((t.truth_name for t in (self.series.targets if self.series else [])
+                      if t.target == target and t.truth_name), None)
+        return named or f"{self.participant}/T{target}"
 
 
 def _number(conditions: dict[str, Any], keys: tuple[str, ...], trial_id: str) -> float | None:
@@ -144,12 +178,14 @@ def collect_trial(archive: Archive, session: Session, trial: Trial, config: Scor
     participant = str(conditions.get("participant") or single or session.participant)
     entry = TrialEntry(trial, participant, session.protocol, _number(conditions, SPEED_KEYS, trial.id),
                        _number(conditions, DISTANCE_KEYS, trial.id),
-                       str(conditions["sensor"]) if conditions.get("sensor") else None)
+                       str(conditions["sensor"]) if conditions.get("sensor") else None, conditions=conditions)
     scores = trial.scores or {}
     if "segmentation" in scores:
         entry.segmentation = validate_segmentation(scores["segmentation"], trial.id)
     path = archive.trial_path(trial)
-    if trial.status in ("aborted", "recording", "interrupted"):
+    if entry.degraded:
+        entry.notes.append("degraded: " + (trial.reason or "the data-quality gates gave no reason"))
+    if trial.status in LEFT_OUT_STATUSES:
         entry.notes.append(f"{trial.status}: left out of the plots" + (f" ({trial.reason})" if trial.reason else ""))
     elif not path.is_file() or archive_module.sha256_of(path) != trial.sha256:
         # A file that is not the one catalogued is never analysed as if it were (rig sessions verify says more).
@@ -162,6 +198,8 @@ def collect_trial(archive: Archive, session: Session, trial: Trial, config: Scor
             entry.notes.append(f"not analysed: {exc}")
     if entry.series is not None and entry.series.uwb_problem:
         entry.notes.append(f"no UWB comparison: {entry.series.uwb_problem}")
+    if entry.series is not None and entry.series.truth_problem:
+        entry.notes.append(f"simulator truth not drawn: {entry.series.truth_problem}")
     score_file = _score_file_pairs(path) if path.is_file() else {}
     entry.pairs = merge_pair_scores(scores, score_file, entry.series)
     return entry

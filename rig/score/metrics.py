@@ -167,6 +167,31 @@ def pearson(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1])
 
 
+def block_rates(grid_t: np.ndarray, lidar: np.ndarray, uwb: np.ndarray, fs_hz: float,
+                window_s: float) -> dict[str, list[float]]:
+    """Both rates in consecutive, non-overlapping windows of exactly ``window_s`` on a common grid.
+
+    For Bland–Altman: overlapping windows (the scores' hop) share most of their samples, so their
+    differences are not independent and the limits of agreement come out narrower than they are.
+    A remainder shorter than a window is dropped rather than scored as a shorter window.
+    Returns the windows' start and end times (s) and both rates (bpm), finite pairs with UWB > 0 only.
+    """
+    width = int(round(window_s * fs_hz))
+    out: dict[str, list[float]] = {"start_s": [], "end_s": [], "lidar_bpm": [], "uwb_bpm": []}
+    if width < 8:
+        return out
+    for start in range(0, len(grid_t) - width + 1, width):
+        stop = start + width
+        l_bpm = respiration.best_rate_bpm(lidar[start:stop], fs_hz)
+        u_bpm = respiration.best_rate_bpm(uwb[start:stop], fs_hz)
+        if np.isfinite(l_bpm) and np.isfinite(u_bpm) and u_bpm > 0:
+            out["start_s"].append(float(grid_t[start]))
+            out["end_s"].append(float(grid_t[start]) + width / fs_hz)
+            out["lidar_bpm"].append(float(l_bpm))
+            out["uwb_bpm"].append(float(u_bpm))
+    return out
+
+
 def compare_pair(lidar_t: np.ndarray, lidar_signal: np.ndarray, uwb_t: np.ndarray, uwb_signal: np.ndarray,
                  config: ScoreConfig) -> dict[str, Any]:
     """Rates and waveform agreement of two band-passed signals given on their own time grids (s)."""
