@@ -75,6 +75,7 @@ def report_json(session: Session, entries: list[TrialEntry], pooled: Pooled, fig
                "quality": e.quality, "conditions": e.conditions, "notes": e.notes,
                "pooled": e.pooled(pooled.include_degraded),
                "odometry": e.series.odometry.source if e.series and e.series.odometry else None,
+               "odometry_later_than_depth_s": e.odometry_offset_s,
                "simulator_truth": bool(e.series and e.series.has_truth)} for e in entries]
     ba = pooled.bland_altman
     document = {

@@ -19,13 +19,14 @@ import numpy as np
 
 from rig.report.data import PlotData
 from rig.report.pooled import Pooled
+from rig.report.references import odometry_offset_s
 from rig.report.series import METHODS, TargetSeries
 from rig.report.trials import TrialEntry, fmt
 
 DPI = 110
 METHOD_COLOURS = {"micp": "tab:blue", "icp_only": "tab:orange", "direct_roi": "tab:green"}
 UWB_COLOUR, TRUTH_COLOUR, ODOMETRY_COLOUR = "tab:gray", "tab:red", "black"
-TIME_AXIS = ("time", "s")
+AXIS_NAMES = {"micp": "y(t) = ICP z − MICP z", "icp_only": "ICP z", "direct_roi": "−RoI depth"}
 
 
 def _figure(width_in: float, height_in: float) -> Any:
@@ -51,6 +52,16 @@ def _legend(ax: Any, *others: Any, loc: str = "upper right") -> None:
         handles, labels = handles + h, labels + lab
     ax.legend(handles, labels, loc=loc, fontsize=7.5, framealpha=0.85)
     ax.grid(alpha=0.3)
+
+
+def _zero_aligned(*axes: Any) -> None:
+    """Zero at the same height on an axis and its twin, with headroom above for the legend."""
+    for ax in axes:
+        lines = [np.asarray(line.get_ydata(), float) for line in ax.get_lines()]
+        values = np.concatenate(lines) if lines else np.zeros(1)
+        top = float(np.nanmax(np.abs(values))) if np.isfinite(values).any() else 1.0
+        top = top if top > 0 else 1.0
+        ax.set_ylim(-1.1 * top, 1.6 * top)
 
 
 def _status_mark(entry: TrialEntry) -> str:
@@ -80,7 +91,7 @@ def respiration_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
         ax.plot(t, y * 1e3, color=METHOD_COLOURS[key], lw=1.3,
                 label=f"{label}: {fmt(metrics.get('lidar_rate_bpm', target.rates_bpm.get(key)))} bpm")
         data.add(name, panel, label, "t", "s", "respiration", "mm", t, y * 1e3)
-        ax.set_ylabel(f"{'y(t)' if key == 'micp' else label} (mm)", color=METHOD_COLOURS[key], fontsize=8.5)
+        ax.set_ylabel(f"{AXIS_NAMES[key]} (mm)", color=METHOD_COLOURS[key], fontsize=8.5)
         reference = ax.twinx()
         if pair is not None:
             reference.plot(pair.grid_t_s, pair.uwb_m * 1e3, color=UWB_COLOUR, lw=1.0, alpha=0.9,
@@ -93,7 +104,9 @@ def respiration_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
             data.add(name, panel, f"simulator truth {target.truth_name}", "t", "s", "chest displacement", "mm",
                      target.truth_t_s, target.truth_m * 1e3)
         if pair is not None or target.truth_m.size:
-            reference.set_ylabel("reference (mm)", color=UWB_COLOUR, fontsize=8.5)
+            reference.set_ylabel("UWB" + (" / truth" if target.truth_m.size else "") + " (mm)", color=UWB_COLOUR,
+                                 fontsize=8.5)
+            _zero_aligned(ax, reference)
         else:
             reference.set_axis_off()
         if pair is not None:
@@ -152,7 +165,10 @@ def translations_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
                 middle.plot(target.t_s, residual, color=colour, lw=1.0, label=label)
                 data.add(name, panel, label, "t", "s", "residual z", "mm", target.t_s, residual)
             middle.set_ylabel("residual (mm)")
-            middle.set_title(f"{panel}: breathing and odometry error, on a mm scale", fontsize=9)
+            offset = odometry_offset_s(target.t_s, target.icp_z_m, odometry)
+            timing = (f"; the odometry runs {abs(offset) * 1e3:.0f} ms {'later' if offset > 0 else 'earlier'} than the "
+                      f"depth frames (fit of the residual to velocity)" if np.isfinite(offset) else "")
+            middle.set_title(f"{panel}: breathing and odometry error, on a mm scale{timing}", fontsize=9)
             _legend(middle)
         bottom = panels[-1]
         panel = f"target {target.target}: ICP − MICP"
@@ -195,6 +211,10 @@ def error_vs_condition(pooled: Pooled, attribute: str, name: str, session_title:
             values = sorted(set(xs.tolist()))
             means = [float(np.nanmean(ys[xs == v])) for v in values]
             ax.plot(values, means, color=METHOD_COLOURS[method], marker="o", lw=1.5, label=label)
+            if method == "micp":  # near zero beside the baselines: its values are written out
+                for v, m in zip(values, means):
+                    ax.annotate(fmt(m, 2), (v, m), textcoords="offset points", xytext=(0, 6), ha="center",
+                                fontsize=7.5, color=METHOD_COLOURS[method])
             data.add(name, title, f"{label} per pair", axis_name, unit, ylabel.split(" (")[0],
                      "bpm" if key == "rate_error_bpm" else "%", xs, ys)
             data.add(name, title, f"{label} mean", axis_name, unit, ylabel.split(" (")[0],
@@ -257,7 +277,7 @@ def bland_altman_figure(pooled: Pooled, name: str, session_title: str, data: Plo
     for trial in ba.trials:
         pick = labels == trial
         mean, diff = (lidar[pick] + uwb[pick]) / 2, lidar[pick] - uwb[pick]
-        ax.scatter(mean, diff, s=26, alpha=0.85, label=f"{trial} ({int(pick.sum())} windows)")
+        ax.scatter(mean, diff, s=26, alpha=0.85, label=f"{trial} ({int(pick.sum())} window{'s' if pick.sum() != 1 else ''})")
         data.add(name, "Bland–Altman", trial, "mean of LiDAR and UWB rate", "bpm", "LiDAR − UWB rate", "bpm",
                  mean, diff)
     ax.axhline(ba.bias_bpm, color="black", lw=1.2, label=f"bias {ba.bias_bpm:+.3f} bpm")

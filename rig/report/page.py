@@ -47,7 +47,7 @@ h2{border-bottom:1px solid #ccc;padding-bottom:0.15em;margin-top:1.6em}section.t
 UNIT_SUFFIXES = (("_cm_s", "cm/s"), ("_m_s", "m/s"), ("_pct", "%"), ("_deg", "°"), ("_hz", "Hz"), ("_bpm", "bpm"),
                  ("_m", "m"), ("_s", "s"))
 SHOWN_CONDITIONS = ("session", "trial", "speed_m_s", "distance_m", "span_m", "participants", "people", "sensor",
-                    "duration_s")
+                    "duration_s", "color")
 """Trial conditions with their own column (or not worth one: the session and trial names)."""
 
 
@@ -117,21 +117,22 @@ def _quality(entry: TrialEntry) -> str:
     return "; ".join(f"{readable_key(k)} {readable_value(v)}" for k, v in quality.items()) if quality else "–"
 
 
-def _trials_table(entries: list[TrialEntry]) -> list[str]:
+def _trials_table(entries: list[TrialEntry], session_conditions: dict[str, Any]) -> list[str]:
     rows = ['<table id="trials"><tr><th class="text">trial</th><th class="text">status</th><th>speed (cm/s)</th>'
             '<th>distance (m)</th><th>travel span (cm)</th><th class="text">participants</th><th class="text">sensor</th>'
-            '<th>duration (s)</th><th class="text">other conditions</th><th class="text">data quality</th>'
-            '<th class="text">notes</th></tr>']
+            '<th>duration (s)</th><th class="text">other conditions of the trial</th>'
+            '<th>odometry later than depth (ms)</th><th class="text">data quality</th><th class="text">notes</th></tr>']
     for e in entries:
         c = e.conditions
-        other = {k: v for k, v in c.items() if k not in SHOWN_CONDITIONS}
+        other = {k: v for k, v in e.own_conditions(session_conditions).items() if k not in SHOWN_CONDITIONS}
+        offset = e.odometry_offset_s
         span = c.get("span_m")
         cells = [f'<td class="text">{_e(e.trial.name)}</td>', f'<td class="text">{_badge(e.trial.status)}</td>',
                  f"<td>{fmt(e.speed_m_s * 100 if e.speed_m_s is not None else None, 0)}</td>",
                  f"<td>{fmt(e.distance_m, 2)}</td>",
                  f"<td>{fmt(span * 100 if isinstance(span, (int, float)) else None, 0)}</td>",
                  f'<td class="text">{_e(_people(e))}</td>', f'<td class="text">{_e(e.sensor or "–")}</td>',
-                 f"<td>{fmt(e.trial.duration_s, 1)}</td>", f'<td class="text">{_e(readable_value(other))}</td>',
+                 f"<td>{fmt(e.trial.duration_s, 1)}</td>", f'<td class="text">{_e(readable_value(other))}</td>', f"<td>{fmt(offset * 1e3, 0)}</td>",
                  f'<td class="text">{_e(_quality(e))}</td>', f'<td class="note">{_e("; ".join(e.notes))}</td>']
         rows.append(f'<tr class="{"degraded" if e.degraded else ""}">' + "".join(cells) + "</tr>")
     rows.append("</table>")
@@ -144,10 +145,12 @@ def _methods_of(entry: TrialEntry, target: Any) -> dict[str, dict[str, Any]]:
 
 
 def _results_table(entries: list[TrialEntry]) -> list[str]:
-    head = "".join(f"<th>{_e(label)} rate (bpm)</th><th>{_e(label)} error (bpm)</th>" for _, label in METHODS)
-    rows = [f'<table id="results"><tr><th class="text">trial</th><th class="text">pair</th><th>UWB rate (bpm)</th>'
-            f"<th>truth rate (bpm)</th>{head}<th>MICP rel. error (%)</th><th>MICP r (waveform)</th>"
-            f'<th>LiDAR−UWB lag (s)</th><th class="text">MICP scores from</th></tr>']
+    groups = "".join(f"<th colspan=2>{_e(label)}</th>" for _, label in METHODS)
+    rows = [f'<table id="results"><tr><th class="text" rowspan=2>trial</th><th class="text" rowspan=2>pair</th>'
+            f"<th rowspan=2>UWB rate (bpm)</th><th rowspan=2>truth rate (bpm)</th>{groups}<th colspan=4>MICP</th></tr>"
+            "<tr>" + "<th>rate (bpm)</th><th>rate error (bpm)</th>" * len(METHODS)
+            + '<th>rel. error (%)</th><th>r (waveform)</th><th>LiDAR−UWB lag (s)</th><th class="text">scores from</th>'
+            "</tr>"]
     for e in entries:
         if not e.pairs:
             continue
@@ -222,7 +225,9 @@ def _definitions(config: ScoreConfig) -> list[str]:
         ("Simulator truth", "In simulated recordings, the true chest displacement (/sim/truth), band-passed like "
          "the LiDAR signal, and the true mean rate. Lab recordings have none."),
         ("Odometry", "The device's displacement along the optical axis from /tf (the base's wheel odometry in "
-         "recorded trials, the true pose in simulations), else /robot/telemetry, relative to the first depth frame."),
+         "recorded trials, the true pose in simulations), else /robot/telemetry, relative to the first depth frame. "
+         "<i>Odometry later than depth</i>: the Δ that best explains ICP z − odometry z as velocity × Δ over the "
+         "moving frames; a clock or stamping offset between the base's and the LiDAR's streams (none when still)."),
         ("Status", "complete: recorded to the end; degraded: recorded, but outside the rig profile's data-quality "
          "limits (reasons in the notes): drawn, marked, and left out of the pooled numbers unless the report is "
          "run with --include-degraded; aborted/interrupted: listed only."),
@@ -261,8 +266,8 @@ def render_html(session: Session, entries: list[TrialEntry], figures: list[Figur
                      f"the data-quality limits: {_e(', '.join(degraded))}"
                      + (" (included in the pooled numbers, as asked)." if pooled.include_degraded else
                         " (left out of the pooled numbers; --include-degraded pools them).") + "</p>")
-    parts += ["<h2>Definitions</h2>", *_definitions(config),
-              "<h2>Trials: conditions and status</h2>", *_trials_table(entries),
+    parts += ['<p>Every number on this page is defined under <a href="#definitions">Definitions</a>.</p>',
+              "<h2>Trials: conditions and status</h2>", *_trials_table(entries, session.conditions),
               "<h2>Rates per trial: MICP and the baselines against UWB</h2>", *_results_table(entries),
               "<h2>Pooled</h2>", *_pooled_section(pooled)]
     if segmentation:
@@ -275,6 +280,7 @@ def render_html(session: Session, entries: list[TrialEntry], figures: list[Figur
     if session_figures:
         parts.append("<h2>Session figures</h2>")
         parts += [_image(f) for f in session_figures]
+    parts += ['<h2 id="definitions">Definitions</h2>', *_definitions(config)]
     for e in entries:
         own = [f for f in figures if f.section == e.trial.name]
         if not own:

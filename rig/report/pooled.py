@@ -105,19 +105,22 @@ def pool(entries: list[TrialEntry], window_s: float, include_degraded: bool = Fa
     """The pooled numbers of ``entries`` (already in natural order)."""
     from rig.score import bland_altman
 
-    counted = [e for e in entries if e.pooled(include_degraded)]
+    scores = {e.trial.name: method_scores(e) for e in entries if e.pooled(include_degraded)}
+    counted = [e for e in entries if any(s.method == "micp" for s in scores.get(e.trial.name, []))]
     left_out = {}
     for e in entries:
         if e in counted:
             continue
-        if e.plottable and e.degraded:
+        if e.plottable and e.degraded and not include_degraded:
             left_out[e.trial.name] = "degraded (--include-degraded pools it)"
+        elif e.plottable:
+            left_out[e.trial.name] = "no UWB comparison"
         else:
             left_out[e.trial.name] = e.trial.status if e.trial.status != "complete" else "not analysed"
     result = Pooled(include_degraded, [e.trial.name for e in counted], left_out)
     for e in counted:
-        result.scores += method_scores(e)
-    scored = {s.trial for s in result.scores if s.method == "micp"}
+        result.scores += scores[e.trial.name]
+    scored = {e.trial.name for e in counted}
     for attribute in ("speed_m_s", "distance_m"):
         values = sorted({getattr(e, attribute) for e in counted
                          if e.trial.name in scored and getattr(e, attribute) is not None})

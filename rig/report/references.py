@@ -149,3 +149,27 @@ def match_truth(target_bboxes: list[tuple[int, int, int, int]], people: list[Tru
         best = max(scored, key=lambda s: s[0], default=(0.0, None))
         out.append(best[1] if best[0] > 0.1 else None)
     return out
+
+
+def odometry_offset_s(t_s: np.ndarray, icp_z_m: np.ndarray, odometry: Odometry | None,
+                      min_speed_m_s: float = 0.01) -> float:
+    """How much later the odometry's stamps run than the depth frames' for the same motion (s), or NaN.
+
+    If the odometry were stamped Δ late, ICP z − odometry z ≈ v·Δ (v the device's velocity): the
+    least-squares Δ (with a constant offset) over the frames where the device moves faster than ``min_speed_m_s``. Breathing
+    (uncorrelated with v over a trial) averages out. A still trial has no motion to time: NaN.
+    """
+    if odometry is None or odometry.t_s.size < 3 or t_s.size < 3:
+        return float("nan")
+    inside = (t_s >= odometry.t_s[0]) & (t_s <= odometry.t_s[-1])
+    if inside.sum() < 3:
+        return float("nan")
+    t, icp = t_s[inside], icp_z_m[inside]
+    z = np.interp(t, odometry.t_s, odometry.z_m)
+    v = np.gradient(z, t)
+    moving = np.abs(v) > min_speed_m_s
+    if moving.sum() < 10:
+        return float("nan")
+    design = np.column_stack([v[moving], np.ones(int(moving.sum()))])  # with an intercept: a constant offset is not a lag
+    (delta, _offset), *_ = np.linalg.lstsq(design, (icp - z)[moving], rcond=None)
+    return float(delta)

@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 CACHE_VERSION = 2
 """Bump when what the cache holds changes: older entries are then recomputed."""
 
-METHODS = (("micp", "MICP (ICP − MICP, eq. 4)"), ("icp_only", "ICP only"), ("direct_roi", "direct RoI depth"))
+METHODS = (("micp", "MICP"), ("icp_only", "ICP only"), ("direct_roi", "direct RoI"))
 """The paper's method and its two baselines (Fig. 5, 6), by key and label."""
 
 

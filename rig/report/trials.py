@@ -73,6 +73,20 @@ class TrialEntry:
         value = getattr(self.trial, "quality", None)
         return value if isinstance(value, dict) and value else None
 
+    @property
+    def odometry_offset_s(self) -> float:
+        """How much later the odometry is stamped than the depth frames (s; NaN when still or without odometry)."""
+        from rig.report.references import odometry_offset_s
+
+        if self.series is None or not self.series.targets:
+            return float("nan")
+        target = self.series.targets[0]
+        return odometry_offset_s(target.t_s, target.icp_z_m, self.series.odometry)
+
+    def own_conditions(self, session: dict[str, Any]) -> dict[str, Any]:
+        """The trial's conditions that the session's do not already say."""
+        return {k: v for k, v in self.trial.conditions.items() if session.get(k) != v}
+
     def pooled(self, include_degraded: bool) -> bool:
         """Whether this trial counts in the session's pooled statistics and figures."""
         return self.plottable and (include_degraded or not self.degraded)
