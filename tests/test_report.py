@@ -199,6 +199,8 @@ def test_micp_beats_the_baselines_and_is_drawn_in_mm_with_the_truth(built):
         micp, icp = rates[(trial, "micp")], rates[(trial, "icp_only")]
         assert micp["rate_error_bpm"] < 1.5 < icp["rate_error_bpm"], trial
         assert abs(micp["truth_rate_bpm"] - micp["uwb_rate_bpm"]) < 1.5
+        # the LiDAR–UWB lag splits into each sensor's lag against the true chest motion
+        assert micp["lag_s"] == pytest.approx(micp["lidar_lag_vs_truth_s"] - micp["uwb_lag_vs_truth_s"], abs=0.05)
     series = {s["series"]: s for s in data["plotted"]
               if s["figure"] == "respiration_speed_10" and s["panel"] == "target 0: MICP"}
     assert {"MICP", "UWB chest displacement"} <= set(series)

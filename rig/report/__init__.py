@@ -1,24 +1,25 @@
-"""`rig report SESSION`: the paper's figures and tables for one archived session, as PNGs and one HTML page.
+"""`rig report SESSION`: one session's results as a self-contained HTML page, its PNGs, CSVs and a JSON.
 
-What is drawn, and from where:
+What is drawn, and from where (docs/report.md):
 
-* per trial, LiDAR against UWB respiration (Fig. 8 and 12) and the ICP / MICP translations along the
-  optical axis with their difference (Fig. 6–8). Neither the catalog nor ``<trial>.score.json`` keeps
-  these series, so they are computed here with the scoring chain's own steps (:mod:`rig.score`) and
-  cached in ``<report>/cache/`` under the trial's sha256 and the configuration: a second report is fast;
-* rate error and relative error per participant (Fig. 10) and against speed and distance (Fig. 11),
-  from the catalog's scores (computed ones where a trial was never scored);
-* a Bland–Altman plot of the windowed LiDAR/UWB rate pairs of all trials (the ``.score.json`` series);
-* Table I (segmentation of raw and CLAHE depth) when trial scores carry a ``segmentation`` entry:
-  ``{"distance_m": 2, "raw": {"details_lost_pct": …, "environment_pct": …, "rel_err_below_5pct": true},
-  "clahe": {…}}``.
+* per trial, each method's respiration (MICP, and the paper's ICP-only and direct-RoI baselines) in mm
+  against the UWB reference and, in simulations, the true chest motion; the ICP / MICP translations
+  with the base's odometry and their difference on its own scale. Neither the catalog nor
+  ``<trial>.score.json`` keeps these series, so they are computed with the scoring chain's own steps
+  and cached in ``<report>/cache/`` under the trial's sha256 and the configuration;
+* per session, only what the trials' conditions make meaningful: error against speed or distance
+  where the pooled trials take several values, per participant where there are several, a
+  Bland–Altman of non-overlapping windows, Table I where trials carry ``segmentation`` scores.
 
-Aborted trials, trials without UWB frames and trials the chain cannot analyse are listed in the
-summary with their status and why, and left out of the plots that need what they lack.
+Degraded trials are drawn and marked, and pooled only with ``--include-degraded``; aborted ones are listed.
 
-The package, one job per module: :mod:`~rig.report.series` (compute and cache each trial's series),
-:mod:`~rig.report.trials` (conditions and scores per trial), :mod:`~rig.report.figures` (the PNGs),
-:mod:`~rig.report.page` (the HTML) and :mod:`~rig.report.build` (the whole report, ``rig report``).
+One job per module: :mod:`~rig.report.references` (odometry and simulator truth from a recording),
+:mod:`~rig.report.series` (compute and cache each trial's series), :mod:`~rig.report.trials`
+(conditions, status and scores per trial), :mod:`~rig.report.pooled` (what is pooled and which
+conditions vary), :mod:`~rig.report.figures` (the PNGs), :mod:`~rig.report.data` (every plotted
+number), :mod:`~rig.report.export` (report.json, trials.csv), :mod:`~rig.report.page` (the HTML),
+:mod:`~rig.report.folder` (which files are the report's own; atomic writes) and
+:mod:`~rig.report.build` (the whole report, ``rig report``).
 """
 
 from __future__ import annotations

@@ -23,13 +23,25 @@ if TYPE_CHECKING:
 
 TRIAL_COLUMNS = ("trial", "status", "pooled", "speed_m_s", "distance_m", "lidar_target", "uwb_target", "person",
                  "method", "rate_bpm", "uwb_rate_bpm", "truth_rate_bpm", "rate_error_bpm", "relative_error_pct",
-                 "waveform_r", "lag_s", "source")
+                 "waveform_r", "lag_s", "lidar_lag_vs_truth_s", "uwb_lag_vs_truth_s", "source")
 PAIR_NUMBERS = ("lidar_rate_bpm", "uwb_rate_bpm", "rate_error_bpm", "relative_error_pct", "waveform_r", "lag_s",
                 "windows", "uwb_range_m")
 
 
 def _number(value: Any) -> Any:
     return value if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
+def _truth_lags(target: Any, pair: Any) -> dict[str, Any]:
+    """MICP's and UWB's lag against the simulator's true chest motion (s), None without truth."""
+    from rig.report.references import lag_s
+
+    if target is None or not target.truth_m.size:
+        return {"lidar_lag_vs_truth_s": None, "uwb_lag_vs_truth_s": None}
+    t, y = target.signals["micp"]
+    return {"lidar_lag_vs_truth_s": lag_s(t, y, target.truth_t_s, target.truth_m),
+            "uwb_lag_vs_truth_s": (lag_s(pair.grid_t_s, pair.uwb_m, target.truth_t_s, target.truth_m)
+                                   if pair is not None else None)}
 
 
 def trial_rows(entries: list[TrialEntry], include_degraded: bool) -> list[dict[str, Any]]:
@@ -44,7 +56,10 @@ def trial_rows(entries: list[TrialEntry], include_degraded: bool) -> list[dict[s
         computed = {p.lidar_target: p.methods for p in (e.series.pairs if e.series else [])}
         for pair in e.pairs:
             target = pair.get("lidar_target")
-            truth = next((t.truth_rate_bpm for t in (e.series.targets if e.series else []) if t.target == target), None)
+            own = next((t for t in (e.series.targets if e.series else []) if t.target == target), None)
+            truth = own.truth_rate_bpm if own is not None else None
+            series = next((p for p in (e.series.pairs if e.series else []) if p.lidar_target == target), None)
+            truth_lags = _truth_lags(own, series)
             for key, _ in METHODS:
                 m = pair if key == "micp" else computed.get(target, {}).get(key, {})
                 rows.append({**base, "lidar_target": target, "uwb_target": pair.get("uwb_target"),
@@ -53,7 +68,9 @@ def trial_rows(entries: list[TrialEntry], include_degraded: bool) -> list[dict[s
                              "rate_error_bpm": _number(m.get("rate_error_bpm")),
                              "relative_error_pct": _number(m.get("relative_error_pct")),
                              "waveform_r": _number(m.get("waveform_r")), "lag_s": _number(m.get("lag_s")),
-                             "source": pair.get("source") if key == "micp" else "computed"})
+                             "source": pair.get("source") if key == "micp" else "computed",
+                             **(truth_lags if key == "micp" else {"lidar_lag_vs_truth_s": None,
+                                                                  "uwb_lag_vs_truth_s": None})})
     return strict_json.clean(rows)
 
 

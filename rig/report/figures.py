@@ -19,13 +19,15 @@ import numpy as np
 
 from rig.report.data import PlotData
 from rig.report.pooled import Pooled
-from rig.report.references import odometry_offset_s
+from rig.report.references import lag_s, odometry_offset_s
 from rig.report.series import METHODS, TargetSeries
 from rig.report.trials import TrialEntry, fmt
 
 DPI = 110
 METHOD_COLOURS = {"micp": "tab:blue", "icp_only": "tab:orange", "direct_roi": "tab:green"}
 UWB_COLOUR, TRUTH_COLOUR, ODOMETRY_COLOUR = "tab:gray", "tab:red", "black"
+STILL_TRAVEL_M = 0.005
+"""Less odometry travel than this over a trial: the device stood still (no residual panel, no timing fit)."""
 AXIS_NAMES = {"micp": "y(t) = ICP z − MICP z", "icp_only": "ICP z", "direct_roi": "−RoI depth"}
 
 
@@ -109,13 +111,20 @@ def respiration_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
             _zero_aligned(ax, reference)
         else:
             reference.set_axis_off()
+        truth_lags = ""
+        if key == "micp" and target.truth_m.size:
+            own = lag_s(t, y, target.truth_t_s, target.truth_m)
+            truth_lags = f"; vs truth: LiDAR {fmt(own, 2)} s"
+            if pair is not None:
+                truth_lags += f", UWB {fmt(lag_s(pair.grid_t_s, pair.uwb_m, target.truth_t_s, target.truth_m), 2)} s"
         if pair is not None:
             lag = metrics.get("lag_s")
             ax.set_title(f"{panel}: rate error {fmt(metrics.get('rate_error_bpm'), 2)} bpm (mean |Δ| over windows), "
                          f"waveform r {fmt(metrics.get('waveform_r'), 2)} at lag {fmt(lag, 2)} s "
-                         f"({'LiDAR later' if (lag or 0) > 0 else 'LiDAR earlier'})", fontsize=9)
+                         f"({'LiDAR later' if (lag or 0) > 0 else 'LiDAR earlier'}){truth_lags}", fontsize=9)
         else:
-            ax.set_title(f"{panel} (no UWB reference: {entry.series.uwb_problem or 'not paired'})", fontsize=9)
+            ax.set_title(f"{panel} (no UWB reference: {entry.series.uwb_problem or 'not paired'}){truth_lags}",
+                         fontsize=9)
         _legend(ax, reference)
     axes[-1].set_xlabel("time since the first depth frame (s)")
     fig.suptitle(f"Respiration by method — {entry.title()}{_status_mark(entry)}", fontsize=11,
@@ -135,7 +144,8 @@ def translations_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
     odometry (what the registration adds to the device's own motion); ICP − MICP on its own scale."""
     assert entry.series is not None and entry.series.targets
     odometry = entry.series.odometry
-    per_target = 3 if odometry is not None else 2
+    moving = odometry is not None and float(np.ptp(odometry.z_m)) > STILL_TRAVEL_M
+    per_target = 3 if moving else 2
     fig = _figure(10.5, 2.5 * per_target * len(entry.series.targets) + 0.7)
     axes = fig.subplots(per_target * len(entry.series.targets), 1, squeeze=False, sharex=True)[:, 0]
     for k, target in enumerate(entry.series.targets):
@@ -153,9 +163,10 @@ def translations_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
             data.add(name, panel, f"base odometry {odometry.source}", "t", "s", "displacement z", "mm",
                      odometry.t_s, odometry.z_m * 1e3)
         top.set_ylabel("z (mm)")
-        top.set_title(f"{panel}: the device's motion dominates both (they differ by a few mm)", fontsize=9)
-        _legend(top)
-        if odometry is not None:
+        top.set_title(f"{panel}: " + ("the device's motion dominates both (they differ by a few mm)" if moving else
+                                      "the device stands still: both follow the body's own motion"), fontsize=9)
+        _legend(top, loc="best")
+        if moving:
             middle = panels[1]
             z_odo = _odometry_on(target, entry)
             panel = f"target {target.target}: translation minus odometry"
@@ -166,10 +177,10 @@ def translations_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
                 data.add(name, panel, label, "t", "s", "residual z", "mm", target.t_s, residual)
             middle.set_ylabel("residual (mm)")
             offset = odometry_offset_s(target.t_s, target.icp_z_m, odometry)
-            timing = (f"; the odometry runs {abs(offset) * 1e3:.0f} ms {'later' if offset > 0 else 'earlier'} than the "
-                      f"depth frames (fit of the residual to velocity)" if np.isfinite(offset) else "")
-            middle.set_title(f"{panel}: breathing and odometry error, on a mm scale{timing}", fontsize=9)
-            _legend(middle)
+            timing = (f"; odometry stamped {abs(offset) * 1e3:.0f} ms {'later' if offset > 0 else 'earlier'} than "
+                      "depth (residual ∝ velocity)" if np.isfinite(offset) else "")
+            middle.set_title(f"{panel}: breathing + odometry error (mm){timing}", fontsize=9)
+            _legend(middle, loc="best")
         bottom = panels[-1]
         panel = f"target {target.target}: ICP − MICP"
         raw = (target.icp_z_m - target.micp_z_m) * 1e3
@@ -180,7 +191,7 @@ def translations_figure(entry: TrialEntry, name: str, data: PlotData) -> bytes:
         data.add(name, panel, "band-passed y(t)", "t", "s", "difference", "mm", t_y, y * 1e3)
         bottom.set_ylabel("difference (mm)")
         bottom.set_title(f"{panel}: the respiration signal, on its own scale", fontsize=9)
-        _legend(bottom)
+        _legend(bottom, loc="best")
     axes[-1].set_xlabel("time since the first depth frame (s)")
     fig.suptitle(f"Device motion elimination — {entry.title()}{_status_mark(entry)}", fontsize=11,
                  color="tab:red" if entry.degraded else "black")
@@ -191,17 +202,20 @@ CONDITION_AXES = {"speed_m_s": ("device speed", "cm/s", 100.0), "distance_m": ("
 
 
 def error_vs_condition(pooled: Pooled, attribute: str, name: str, session_title: str, data: PlotData) -> bytes:
-    """Fig. 11 with the baselines: each method's rate error and relative error against one varied condition.
+    """Fig. 11 with the baselines: each method's rate error and relative error against one varied condition,
+    and MICP's rate error again on its own scale (beside the baselines it sits on the axis).
 
     One line per method through the mean over the pooled pairs at each value; each pair is a dot.
     """
     axis_name, unit, scale = CONDITION_AXES[attribute]
-    fig = _figure(11, 4.4)
-    axes = fig.subplots(1, 2)
-    for ax, (key, ylabel, title) in zip(axes, (
-            ("rate_error_bpm", "rate error (bpm)", "(a) rate error: mean |method − UWB| over windows"),
-            ("relative_error_pct", "relative error (%)", "(b) relative error: mean |method − UWB| / UWB"))):
-        for method, label in METHODS:
+    fig = _figure(13, 4.4)
+    axes = fig.subplots(1, 3)
+    panels = (("rate_error_bpm", "rate error (bpm)", "(a) rate error: mean |method − UWB| over windows", METHODS),
+              ("relative_error_pct", "relative error (%)", "(b) relative error: mean |method − UWB| / UWB", METHODS),
+              ("rate_error_bpm", "MICP rate error (bpm)", "(c) MICP alone, on its own scale", METHODS[:1]))
+    for ax, (key, ylabel, title, methods) in zip(axes, panels):
+        unit_y = "bpm" if key == "rate_error_bpm" else "%"
+        for method, label in methods:
             scores = [s for s in pooled.scores if s.method == method and getattr(s, attribute) is not None]
             if not scores:
                 continue
@@ -211,14 +225,8 @@ def error_vs_condition(pooled: Pooled, attribute: str, name: str, session_title:
             values = sorted(set(xs.tolist()))
             means = [float(np.nanmean(ys[xs == v])) for v in values]
             ax.plot(values, means, color=METHOD_COLOURS[method], marker="o", lw=1.5, label=label)
-            if method == "micp":  # near zero beside the baselines: its values are written out
-                for v, m in zip(values, means):
-                    ax.annotate(fmt(m, 2), (v, m), textcoords="offset points", xytext=(0, 6), ha="center",
-                                fontsize=7.5, color=METHOD_COLOURS[method])
-            data.add(name, title, f"{label} per pair", axis_name, unit, ylabel.split(" (")[0],
-                     "bpm" if key == "rate_error_bpm" else "%", xs, ys)
-            data.add(name, title, f"{label} mean", axis_name, unit, ylabel.split(" (")[0],
-                     "bpm" if key == "rate_error_bpm" else "%", values, means)
+            data.add(name, title, f"{label} per pair", axis_name, unit, ylabel, unit_y, xs, ys)
+            data.add(name, title, f"{label} mean", axis_name, unit, ylabel, unit_y, values, means)
         if key == "relative_error_pct":
             ax.axhline(5.0, color="tab:red", ls=":", lw=1, label="5 % (paper's bound)")
         ax.set_xticks(sorted({v * scale for v in pooled.varied[attribute]}))

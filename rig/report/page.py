@@ -35,7 +35,7 @@ class Figure:
 
 _CSS = """body{font-family:system-ui,sans-serif;margin:2em auto;max-width:1250px;padding:0 1em;color:#222;line-height:1.4}
 table{border-collapse:collapse;margin:0.6em 0 1.2em;font-size:0.86em}th,td{border:1px solid #bbb;padding:3px 7px;text-align:right;vertical-align:top}
-th{background:#eee}td.text,th.text{text-align:left}img{max-width:100%;border:1px solid #ddd;margin:0.3em 0}
+th{background:#eee}th[colspan]{text-align:center}td.text,th.text{text-align:left}img{max-width:100%;border:1px solid #ddd;margin:0.3em 0}
 figure{margin:1em 0}figcaption{font-size:0.9em;color:#444;max-width:1100px}
 dl.header{display:grid;grid-template-columns:max-content auto;gap:2px 1em}dt{font-weight:bold}dd{margin:0}
 dl.defs dt{margin-top:0.5em}dl.defs dd{margin-left:1.5em;max-width:1100px}
@@ -218,7 +218,9 @@ def _definitions(config: ScoreConfig) -> list[str]:
         ("Relative error (%)", "The same mean over windows of |method − UWB| / UWB, in percent."),
         ("Waveform r, lag (s)", "The largest Pearson correlation of the band-passed MICP and UWB waveforms over "
          f"shifts of ±{config.max_lag_s:g} s; the lag is that shift (positive: the LiDAR signal runs later than the "
-         "UWB one). The figures draw both signals unshifted, on the recording's timeline."),
+         "UWB one). The figures draw both signals unshifted, on the recording's timeline. With simulator truth, "
+         "the MICP panel also gives each sensor's lag against the true chest motion, which says which of the "
+         "two streams the LiDAR–UWB lag comes from."),
         ("Bland–Altman", f"MICP − UWB rate against their mean, in non-overlapping {config.window_s:g} s windows "
          "(overlapping windows share most of their samples, so they would make the limits look narrower than they "
          "are); bias = mean difference, limits = bias ± 1.96 SD."),

@@ -173,3 +173,20 @@ def odometry_offset_s(t_s: np.ndarray, icp_z_m: np.ndarray, odometry: Odometry |
     design = np.column_stack([v[moving], np.ones(int(moving.sum()))])  # with an intercept: a constant offset is not a lag
     (delta, _offset), *_ = np.linalg.lstsq(design, (icp - z)[moving], rcond=None)
     return float(delta)
+
+
+def lag_s(t_a: np.ndarray, a: np.ndarray, t_b: np.ndarray, b: np.ndarray, fs_hz: float = 10.0,
+          max_lag_s: float = 2.0) -> float:
+    """How much later signal ``a`` runs than ``b`` (s), by cross-correlation on their common span; NaN if none.
+
+    With the simulator's truth as ``b`` this splits the LiDAR–UWB lag into each sensor's own delay.
+    """
+    from rig.score.metrics import common_grid, lagged_correlation
+
+    if t_a.size < 8 or t_b.size < 8:
+        return float("nan")
+    grid = common_grid(t_a, t_b, fs_hz)
+    if grid.size < 8 * fs_hz:
+        return float("nan")
+    _r, lag, _r0 = lagged_correlation(np.interp(grid, t_a, a), np.interp(grid, t_b, b), fs_hz, max_lag_s)
+    return lag
