@@ -223,7 +223,7 @@ def fmt(value: Any, digits: int = 2, unit: str = "") -> str:
     """A number as the page and the figures write it: "–" where there is none."""
     if value is None or isinstance(value, str) or not np.isfinite(value):
         return "–"
-    return f"{value:.{digits}f}{unit}"
+    return f"{round(float(value), digits) + 0.0:.{digits}f}{unit}"  # + 0.0: never "-0.00"
 
 
 def segmentation_rows(entries: list[TrialEntry]) -> list[list[str]]:
