@@ -30,6 +30,8 @@ from rig.device_set import DeviceSet, SearchPlaces
 from rig.profile import RigProfile, builtin_profile
 
 if TYPE_CHECKING:
+    from rig.record.recorder import Recorder
+    from rig.record.truth import SimTruthRecorder
     from drivers.l515.simulator import L515Simulator
     from drivers.robot_base.bumble_backend import VirtualAir
     from drivers.robot_base.simulator import RobotBaseSimulator
@@ -151,6 +153,14 @@ class SimulatedDeviceSet(DeviceSet):
 
     def stats(self) -> dict[str, Any]:
         return self.world.stats() if self.world is not None else {}
+
+    def record_truth(self, recorder: Recorder) -> SimTruthRecorder:
+        """Start writing the open world's truth channels into ``recorder`` (``/sim/capture``, ``/sim/truth``)."""
+        from rig.record.truth import SimTruthRecorder
+
+        if self.world is None:
+            raise RuntimeError("record_truth: no trial is open")
+        return SimTruthRecorder(recorder, self.world).start()
 
 
 __all__ = ["SimulatedDeviceSet", "SimulatedWorld", "emulated_port_info", "default_conditions"]

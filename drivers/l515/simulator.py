@@ -35,6 +35,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -182,6 +183,8 @@ class L515Simulator:
         self._drop_next = 0
         self._stall_until_true_s = -1.0
         self._host_t0_ns = 0
+        self.on_record: Callable[[SimFrameRecord], None] | None = None
+        """Called (feeder thread; keep it short) with each delivered frame's record: the truth channel."""
 
     # -- the software device --------------------------------------------------------------------
     def _build_device(self) -> tuple[rs.software_device, rs.software_sensor]:
@@ -234,6 +237,10 @@ class L515Simulator:
         """Scene time (s) of a host ``time.monotonic_ns()`` reading (default: now)."""
         ns = time.monotonic_ns() if host_ns is None else host_ns
         return (ns - self._host_t0_ns) / 1e9
+
+    def host_ns_of(self, true_s: float) -> int:
+        """The host ``time.monotonic_ns()`` at scene time ``true_s`` (the inverse of :meth:`true_time`)."""
+        return self._host_t0_ns + int(round(true_s * 1e9))
 
     def record_for(self, frame_number: int) -> SimFrameRecord | None:
         """The record of the latest delivered frame with this number."""
@@ -398,8 +405,11 @@ class L515Simulator:
             self._inject_color(job.color_profile, capture.rgb, job.number, device_t)
         self.stats.delivered += 1
         self.stats.late += int(late)
-        self.records.append(SimFrameRecord(job.number, job.t_capture, device_t, time.monotonic_ns(),
-                                           capture.render_s, late, job.world_from_device, capture.truth))
+        record = SimFrameRecord(job.number, job.t_capture, device_t, time.monotonic_ns(), capture.render_s, late,
+                                job.world_from_device, capture.truth)
+        self.records.append(record)
+        if self.on_record is not None:
+            self.on_record(record)
         behind = self.true_time() - (t_start + next_number * period)
         if behind > self.config.max_lag_s:  # the link drops what it cannot carry
             caught_up = int(np.floor((self.true_time() - t_start) / period))

@@ -545,6 +545,8 @@ class RobotBaseSimulator:
         self._advertising_task: asyncio.Task[None] | None = None
         self.connection_count = 0
         self.reboots = 0
+        self.on_telemetry: Callable[[float, Telemetry], None] | None = None
+        """Called (on the event loop) with each telemetry frame's true sampling time and content: the truth channel."""
 
     def now(self) -> float:
         """True scene time in seconds."""
@@ -682,8 +684,11 @@ class RobotBaseSimulator:
             firmware.tick(self.now())
             n += 1
             if n % telemetry_every == 0 and self.device is not None and self.device.connections:
-                seq, telemetry = firmware.telemetry(self.now())
+                true_s = self.now()
+                seq, telemetry = firmware.telemetry(true_s)
                 self._queue(encode(telemetry, seq))
+                if self.on_telemetry is not None:
+                    self.on_telemetry(true_s, telemetry)
 
     # fault injection
 

@@ -271,7 +271,15 @@ def _summary(results: list[tuple[BenchVariant, list[DeviceResult]]]) -> dict[str
 
 def add_bench_sync_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``rig bench sync``."""
-    parser.add_argument("--duration", type=float, default=600.0, help="simulated time per variant, s (default 600)")
+    parser.add_argument("--end-to-end", action="store_true",
+                        help="record a real simulated session instead (all three simulators, render lag, recorder) "
+                             "and score every stream's log_time against the truth channel, online and after resync")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="time, s: simulated per variant (default 600), or recorded with --end-to-end (default 30)")
+    parser.add_argument("--speed", type=float, default=0.0,
+                        help="--end-to-end: base speed in m/s, back and forth (default 0: still)")
+    parser.add_argument("--keep", metavar="FILE", default=None,
+                        help="--end-to-end: keep the recording at FILE (.mcap) instead of a temporary file")
     parser.add_argument("--drift-ppm", type=float, default=100.0, help="device clock drift (default 100 ppm)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
 
@@ -283,6 +291,12 @@ def bench_sync(args: argparse.Namespace) -> int:
     """Run the variants and print a rich table (or ``--json``); 1 if a p99 misses 1 ms."""
     from rig.errors import RigError
 
+    if getattr(args, "end_to_end", False):
+        from rig.clock.e2e import bench_end_to_end
+
+        args.duration = 30.0 if args.duration is None else args.duration
+        return bench_end_to_end(args)
+    args.duration = 600.0 if args.duration is None else args.duration
     if not (args.duration >= 30.0):
         raise RigError(f"--duration: need at least 30 simulated seconds, got {args.duration!r}")
     results = run_bench(default_variants(args.duration, args.drift_ppm, args.seed))

@@ -39,6 +39,16 @@ RECORDER_STATS: dict[str, Any] = {
         "devices": {"type": "object"},
     },
 }
+SIM_CAPTURE: dict[str, Any] = {
+    "title": "lidar_rig.SimCapture", "type": "object",
+    "description": "Simulation only: the true capture time (log_time, host timeline) of one recorded device "
+                   "message, found by topic and publish_time (= device_time_ns).",
+    "properties": {"topic": {"type": "string"}, "device_time_ns": {"type": "integer"},
+                   "true_time_ns": {"type": "integer"}, "scene_time_s": {"type": "number"},
+                   "frame_number": {"type": "integer"}, "frame_counter": {"type": "integer"},
+                   "device_time_us": {"type": "integer"}},
+    "required": ["topic", "device_time_ns", "true_time_ns", "scene_time_s"],
+}
 STRAYSCANNER_IMU: dict[str, Any] = {
     "title": "strayscanner.Imu",
     "description": "Stray Scanner imu.csv sample in the iPhone's CoreMotion device frame "

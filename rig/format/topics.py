@@ -18,6 +18,9 @@ TF = "/tf"
 # Simulator ground truth.
 TRUTH = "/sim/truth"
 INSTANCES = "/sim/instances"
+SIM_CAPTURE = "/sim/capture"
+"""Simulation only: each recorded device message's true capture time (log_time), keyed by the
+message's topic and ``publish_time`` (its device stamp)."""
 
 # The UWB radar (X4M05) and the robot base.
 UWB_BASEBAND = "/uwb/baseband"
@@ -66,3 +69,6 @@ DEVICE_STAMPED: dict[str, str] = {
 
 FOLLOWERS: dict[str, str] = {CALIBRATION: "l515", TF: "robot_base"}
 """Topics written with the same stamp as a device-stamped message, which they follow."""
+
+CAPTURE_TRUTH_TOPICS: tuple[str, ...] = (DEPTH, UWB_BASEBAND, ROBOT_TELEMETRY)
+"""The device-stamped topics a simulated recording has ``/sim/capture`` truth for (one per message)."""

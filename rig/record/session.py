@@ -93,6 +93,7 @@ class RecordingSession:
         self._closers.append(("device loop", self.loop.stop))
         self.places = self.loop.run(self._enter_device_set(), OPEN_TIMEOUT_S, "opening the device set")
         self._closers.append(("device set", self._exit_device_set))
+        self._record_truth()
         self._open_l515()
         self._open_x4m05()
         self._open_robot_base()
@@ -106,6 +107,13 @@ class RecordingSession:
 
     def _exit_device_set(self) -> None:
         self.loop.run(self._device_set_exit.aclose(), OPEN_TIMEOUT_S, "closing the device set")
+
+    def _record_truth(self) -> None:
+        """Simulation only: the device set writes each message's true capture time (rig.record.truth);
+        it stops after the readers, so every recorded message has its truth."""
+        record_truth = getattr(self.device_set, "record_truth", None)
+        if self.device_set.simulated and record_truth is not None:
+            self._closers.append(("sim truth", record_truth(self.recorder).stop))
 
     def _open_l515(self) -> None:
         assert self.places is not None
