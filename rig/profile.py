@@ -82,6 +82,9 @@ class LidarProfile:
                                     Bound(0, 100, ""))
     receiver_gain: float | None = key(None, "receiver gain (device units, checked against the camera's range)",
                                       Bound(0, 100, ""))
+    arrival_latency_s: float = key(0.0, "smallest delay from a frame's readout stamp to the driver receiving it, s: "
+                                   "removed from the clock fit, which one-way stamps cannot tell from an offset "
+                                   "(calibrate per laptop; 0: depth log_time late by that much)", Bound(0.0, 0.1, "s"))
 
 
 @dataclass(frozen=True)

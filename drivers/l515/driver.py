@@ -118,6 +118,37 @@ class L515DepthFrame:
     def depth_m(self) -> np.ndarray:
         return self.depth.astype(np.float32) * np.float32(self.depth_unit_m)
 
+    @property
+    def readout_timestamp_s(self) -> float:
+        """Device time at which readout and transmission of the frame began (librealsense's
+        ``frame_timestamp``): the stamp closest to the frame's arrival, so the one a host clock
+        fit uses. ``device_timestamp_s`` when the frame does not carry both stamps."""
+        return self.device_timestamp_s + self._readout_lag_s()[1]
+
+    @property
+    def capture_timestamp_s(self) -> float:
+        """Device time of the capture, the middle of the exposure (``sensor_timestamp``), whichever
+        of the two stamps librealsense made ``get_timestamp()``; ``device_timestamp_s`` without them."""
+        return self.device_timestamp_s - self._readout_lag_s()[0]
+
+    def _readout_lag_s(self) -> tuple[float, float]:
+        """(readout − capture already in ``device_timestamp_s``, still to add for readout), seconds.
+
+        The metadata are µs on the device clock, possibly 32-bit: only their difference is used,
+        modulo 2^32, and only when it is a plausible latency (0–1 s).
+        """
+        sensor, readout = self.metadata.get("sensor_timestamp"), self.metadata.get("frame_timestamp")
+        if sensor is None or readout is None:
+            return 0.0, 0.0
+        lag_us = (readout - sensor) % (1 << 32)
+        if lag_us >= 1_000_000:
+            return 0.0, 0.0
+        own_us = int(round(self.device_timestamp_s * 1e6))
+        if abs((own_us - readout + (1 << 31)) % (1 << 32) - (1 << 31)) < abs(
+                (own_us - sensor + (1 << 31)) % (1 << 32) - (1 << 31)):
+            return lag_us * 1e-6, 0.0  # get_timestamp() is the readout stamp
+        return 0.0, lag_us * 1e-6
+
 
 @dataclass
 class L515Config:

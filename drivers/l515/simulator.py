@@ -10,8 +10,13 @@ A feeder thread renders the scene at the nominal 30 Hz capture times and stamps
 each frame with the simulated device clock at that capture time, never at the
 (later) time it was rendered, so timestamps stay honest when rendering is slow;
 such frames are counted as late, and when the feeder falls further behind it
-skips frame numbers, as an overloaded USB link drops frames. Every delivered
-frame is recorded with its true time, device time and scene truth.
+skips frame numbers, as an overloaded USB link drops frames. The time it took
+to render is the simulated camera's processing latency, and the frame says so
+as an L515 does: ``frame_timestamp`` (readout and transmission start, the
+device clock when the image is ready) next to ``sensor_timestamp`` (the
+capture); the host fits its clock on the former, whose delay to the host is the
+USB transfer only. Every delivered frame is recorded with its true time,
+device time and scene truth.
 
 Rendering runs in a worker process by default (``drivers.l515.render_worker``):
 in the process of the other simulators it would hold the GIL and a core. The
@@ -388,6 +393,9 @@ class L515Simulator:
 
     def _deliver(self, job: "_Pending", capture: Capture, next_number: int, period: float, t_start: float) -> int:
         """Stamp and inject one rendered capture; returns the next frame number to capture."""
+        # Readout and transmission start now, when the image is ready (the device clock's frame_timestamp);
+        # the stamp of the capture itself is the middle of its exposure (sensor_timestamp, get_timestamp()).
+        readout_device_t = float(self.config.clock.device_time(self.true_time()))
         time.sleep(self.config.delay.sample())  # USB transfer before the host sees it
         device_t = float(self.config.clock.device_time(job.t_capture))
         late = self.true_time() > job.t_capture + period
@@ -400,7 +408,7 @@ class L515Simulator:
             return next_number
         # Both images of a capture go in back to back, as the camera sends them, so that
         # librealsense's syncer pairs them instead of giving up on a colour frame still rendering.
-        self._inject(job.profile, capture.raw, job.number, device_t)
+        self._inject(job.profile, capture.raw, job.number, device_t, readout_device_t)
         if job.color_profile is not None and capture.rgb is not None:
             self._inject_color(job.color_profile, capture.rgb, job.number, device_t)
         self.stats.delivered += 1
@@ -437,8 +445,15 @@ class L515Simulator:
         frame.profile = profile
         self._color_sensor.on_video_frame(frame)
 
-    def _inject(self, profile: rs.video_stream_profile, raw: np.ndarray, number: int, device_t: float) -> None:
+    def _inject(self, profile: rs.video_stream_profile, raw: np.ndarray, number: int, device_t: float,
+                readout_device_t: float) -> None:
         """Hand one z16 image to librealsense with hardware-clock stamp and metadata.
+
+        As librealsense defines them: ``sensor_timestamp`` (and the frame's own timestamp) is the
+        middle of the exposure, ``device_t``; ``frame_timestamp`` is when readout and transmission
+        began, ``readout_device_t``, after the rendering (the simulated camera's processing latency).
+        The host's clock model fits its receive times against the latter, which only the USB
+        transfer separates from the arrival.
 
         A fresh ``software_video_frame`` per frame: the binding copies the pixels into a
         buffer librealsense frees itself, and re-setting ``pixels`` on a reused object would
@@ -448,7 +463,7 @@ class L515Simulator:
         md = rs.frame_metadata_value
         sensor = self._sensor
         sensor.set_metadata(md.frame_counter, number)
-        sensor.set_metadata(md.frame_timestamp, stamp_us)
+        sensor.set_metadata(md.frame_timestamp, int(round(readout_device_t * 1e6)))
         sensor.set_metadata(md.sensor_timestamp, stamp_us)
         sensor.set_metadata(md.time_of_arrival, time.time_ns() // 1_000_000)
         sensor.set_metadata(md.actual_fps, SUPPORTED_FPS * 1000)

@@ -19,8 +19,11 @@ The model is piecewise: a clock reset, reboot or jump starts a new
 misses the current model by more than ``jump_tolerance_s`` (probes 5 ms plus
 half its round trip: an asymmetric delay cannot move an NTP offset further
 than that, so a min-RTT burst beyond it is proof of a jump; stamps 50 ms).
+A stamp that arrives *late* by less than ``max_delay_s`` is a slow transfer,
+not a suspect (envelope fits: the envelope lies below it anyway).
 Jumps smaller than the tolerance are not detected; for stamps they bend the
-envelope (a backward one is ignored until the window forgets the old points).  Suspects are
+envelope (a backward one, up to ``max_delay_s``, is ignored until the window
+forgets the old points).  Suspects are
 held back; ``confirm_count`` consecutive suspects that agree with each other
 start a new segment, anything else drops them (USB stalls and late frames).
 Counters that wrap (``wrap_period_s``) are unwrapped against the model's
@@ -406,7 +409,7 @@ class ClockSync:
             miss = point.host_s - float(seg.fit.to_host(device))
         else:
             miss = point.host_s - seg.host_last_s - (device - seg.device_last_s) * (1.0 + seg.prior_drift)
-        if abs(miss) <= self.config.jump_tolerance_s + point.half_round_trip_s:
+        if abs(miss) <= self.config.jump_tolerance_s + point.half_round_trip_s or self._late_stamp(miss):
             if self._suspects:
                 self.rejected += len(self._suspects)
                 self._suspects = []
@@ -414,6 +417,16 @@ class ClockSync:
             return
         self._suspects.append(point)
         self._confirm_jump()
+
+    def _late_stamp(self, miss_s: float) -> bool:
+        """A stamp arriving later than the model expects, by less than ``max_delay_s``: a slow
+        transfer (a loaded host, a USB hiccup), never evidence of a jump. A run of such frames
+        agreeing with each other is a backlog, and starting a segment on it put the clock a
+        backlog late until the next "jump" back (the L515's spurious resets). The envelope lies
+        below it, so accepting it costs nothing; a backward clock step smaller than ``max_delay_s``
+        goes undetected, as for any one-way stamp."""
+        return self.config.source == "stamps" and self.config.stamp_fit == "envelope" and (
+            0.0 < miss_s <= self.config.max_delay_s)
 
     def _confirm_jump(self) -> None:
         """Start a segment when the newest suspects agree with each other; else age them out."""

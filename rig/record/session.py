@@ -24,6 +24,7 @@ from typing import Any
 
 from protocols.api import TrialConditions
 from rig import connect
+from rig.clock import ClockConfig
 from rig.device_set import DeviceSet, SearchPlaces
 from rig.errors import RigError
 from rig.loop_thread import LoopThread
@@ -120,7 +121,8 @@ class RecordingSession:
         driver = connect.open_l515(self.places, self.profile, color=self.config.conditions.color)
         self._closers.append(("l515", driver.stop))
         self._devices["l515"] = connect.l515_metadata(driver)
-        self.l515 = L515Source(self.recorder, driver)
+        self.l515 = L515Source(self.recorder, driver, ClockConfig(
+            device="l515", source="stamps", fixed_latency_s=self.profile.lidar.arrival_latency_s))
         self._closers.append(("l515 reader", self.l515.stop))
         self.recorder.add_stats_source("l515", self.l515.stats)
 

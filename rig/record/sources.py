@@ -32,6 +32,8 @@ from rig.record.recorder import Recorder, Stream
 log = logging.getLogger(__name__)
 
 CALIBRATION_PERIOD_S = 1.0
+MAX_HELD_TELEMETRY = 100
+"""Telemetry held back while the base's clock has no fit yet (5 s at 20 Hz; beyond, stamped by arrival)."""
 
 
 @dataclass
@@ -163,10 +165,14 @@ class L515Source(_ThreadedSource):
             self.recorder.event(f"l515 lost: {self.loss_reason}", level="error", name="l515")
 
     def _handle(self, frame: Any) -> None:
+        # The clock is fitted on the readout stamp (only the USB transfer lies between it and the
+        # arrival); the frame is placed at its capture stamp, mapped through that clock. Fitting the
+        # capture stamp would take the camera's processing latency for transport delay.
         arrival_s = frame.host_receive_ns / 1e9
-        self.clock.add(StampSample(device_s=frame.device_timestamp_s, host_receive_s=arrival_s))
-        stamp = self.clock.to_host_ns(frame.device_timestamp_s, arrival_s)
-        device_ns = int(round(frame.device_timestamp_s * 1e9))
+        capture_s = frame.capture_timestamp_s
+        self.clock.add(StampSample(device_s=frame.readout_timestamp_s, host_receive_s=arrival_s))
+        stamp = self.clock.to_host_ns(capture_s, arrival_s)
+        device_ns = int(round(capture_s * 1e9))
         self.clock.stats.messages += 1
         if arrival_s - self._last_calibration_s >= CALIBRATION_PERIOD_S:
             self._last_calibration_s = arrival_s
@@ -315,6 +321,7 @@ class RobotBaseSource:
         self._last_probe_s = -math.inf
         self._fault_noted: str | None = None
         self.telemetry = 0
+        self._held: list[Any] = []
 
     def start(self, timeout_s: float = 15.0) -> Any:
         """Connect the base, start the telemetry and clock tasks; returns the driver."""
@@ -369,6 +376,26 @@ class RobotBaseSource:
             self._handle(sample)
 
     def _handle(self, sample: Any) -> None:
+        """Hold telemetry until the heartbeat clock has settled (two bursts, ~1.6 s after connecting),
+        then write it mapped: stamped by its arrival instead, the first second of every trial was off
+        by the BLE delay (~4 ms), more than the 1 ms the rig keeps."""
+        if not self._clock_settled() and len(self._held) < MAX_HELD_TELEMETRY:
+            self._held.append(sample)
+            return
+        self._release_held()
+        self._write_telemetry(sample)
+
+    def _clock_settled(self) -> bool:
+        """Two bursts in the current segment: one min-RTT heartbeat alone is off by its asymmetry (~1 ms)."""
+        segments = self.clock.sync.segments if self.clock.sync.synchronised else []
+        return bool(segments) and segments[-1].n_points >= 2
+
+    def _release_held(self) -> None:
+        held, self._held = self._held, []
+        for sample in held:
+            self._write_telemetry(sample)
+
+    def _write_telemetry(self, sample: Any) -> None:
         t = sample.telemetry
         arrival_s = sample.host_receive_ns / 1e9
         stamp = self.clock.to_host_ns(t.device_time_us / 1e6, arrival_s)
@@ -413,6 +440,7 @@ class RobotBaseSource:
             for task in self._tasks:
                 task.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
+            self._release_held()  # a trial shorter than the first clock burst: stamped by arrival
             if self.base is not None:
                 await self.base.close()
 
