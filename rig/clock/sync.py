@@ -80,7 +80,7 @@ class ClockConfig:
     burst_window_s: float = 1.0  # … 64 ms apart; a probe later than this starts a new burst
     max_round_trip_s: float = 0.25  # a burst whose best probe took longer is discarded
     refit_interval_s: float = 1.0  # stamps: refit the envelope at most this often
-    min_drift_span_s: float = 2.0  # below this span the drift is held, only the offset fit
+    min_drift_span_s: float = 10.0  # below this span the drift is held at the prior, only the offset fit (see refit)
     max_drift_ppm: float = 1000.0  # fitted drift is clamped to ± this
     drift_prior_ppm: float = 100.0  # Huber fits: sigma of the drift prior (crystal tolerance)
     jump_threshold_s: float | None = None  # miss that makes a point suspect (probes 5 ms, stamps 50 ms)
@@ -265,7 +265,14 @@ class _SegmentState:
             self.refit()
 
     def refit(self) -> None:
-        """Fit the window; hold the drift at the prior while the span is too short to tell."""
+        """Fit the window; hold the drift at the prior while the span is too short to tell.
+
+        Why 10 s: a slope from a few seconds of points is off by their scatter over the span
+        (0.3 ms / 1.5 s = 200 ppm), and the newest sample sits half a span from the centre, so
+        an online fit at 2–5 s put samples 0.8–1.1 ms off (end-to-end bench); the robust scale of
+        a handful of points is too small for the Huber fit's drift prior to catch that. A held
+        drift errs by the crystal's own drift over the span instead (30 ppm × 10 s = 0.3 ms).
+        """
         if not len(self._points):
             return
         device, host, half_round_trip = self._points.columns()

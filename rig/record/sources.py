@@ -32,6 +32,8 @@ from rig.record.recorder import Recorder, Stream
 log = logging.getLogger(__name__)
 
 CALIBRATION_PERIOD_S = 1.0
+L515_SETTLE_STAMPS = 15
+"""Frames held at the start of an L515 clock segment (0.5 s): then the envelope has seen a fast transfer."""
 MAX_HELD_TELEMETRY = 100
 """Telemetry held back while the base's clock has no fit yet (5 s at 20 Hz; beyond, stamped by arrival)."""
 
@@ -74,6 +76,12 @@ class ClockedStream:
     def flush(self) -> None:
         with self._lock:
             self.sync.flush()
+
+    def settled(self, min_points: int) -> bool:
+        """The current clock segment has a fit from at least ``min_points`` points (stamps or bursts)."""
+        with self._lock:
+            segments = self.sync.segments if self.sync.synchronised else []
+        return bool(segments) and segments[-1].n_points >= min_points
 
     def to_host_ns(self, device_s: float, arrival_monotonic_s: float) -> int:
         """Capture time on the host timeline; the arrival time while the clock is not yet fitted."""
@@ -142,6 +150,7 @@ class L515Source(_ThreadedSource):
         self.stream = recorder.stream("l515")
         self.clock = ClockedStream(recorder, self.stream, clock or ClockConfig(device="l515", source="stamps"))
         self._last_calibration_s = -math.inf
+        self._held: list[Any] = []
         self.lost_reported = False
         self.loss_reason = ""
 
@@ -165,15 +174,36 @@ class L515Source(_ThreadedSource):
             self.recorder.event(f"l515 lost: {self.loss_reason}", level="error", name="l515")
 
     def _handle(self, frame: Any) -> None:
+        """Feed the clock; hold the first frames of a clock segment until its envelope has
+        ``L515_SETTLE_STAMPS`` stamps (a young envelope is as late as its few first delays)."""
         # The clock is fitted on the readout stamp (only the USB transfer lies between it and the
         # arrival); the frame is placed at its capture stamp, mapped through that clock. Fitting the
         # capture stamp would take the camera's processing latency for transport delay.
+        self.clock.add(StampSample(device_s=frame.readout_timestamp_s, host_receive_s=frame.host_receive_ns / 1e9))
+        self.clock.stats.messages += 1
+        if not self.clock.settled(L515_SETTLE_STAMPS) and len(self._held) < L515_SETTLE_STAMPS:
+            self._held.append(frame)
+            return
+        self._release_held()
+        self._write(frame)
+
+    def _release_held(self) -> None:
+        held, self._held = self._held, []
+        for frame in held:
+            self._write(frame)
+
+    def stop(self) -> None:
+        super().stop()
+        self._release_held()  # a stream shorter than the settling: written with what the clock has
+
+    def _write(self, frame: Any) -> None:
         arrival_s = frame.host_receive_ns / 1e9
         capture_s = frame.capture_timestamp_s
-        self.clock.add(StampSample(device_s=frame.readout_timestamp_s, host_receive_s=arrival_s))
-        stamp = self.clock.to_host_ns(capture_s, arrival_s)
+        # Read the capture stamp as if it had been sent at once: the camera's own processing time
+        # (readout − capture, 0.6 s behind on a loaded machine) is not a transport delay that the
+        # clock's plausibility bound (max_delay_s) should judge.
+        stamp = self.clock.to_host_ns(capture_s, arrival_s - (frame.readout_timestamp_s - capture_s))
         device_ns = int(round(capture_s * 1e9))
-        self.clock.stats.messages += 1
         if arrival_s - self._last_calibration_s >= CALIBRATION_PERIOD_S:
             self._last_calibration_s = arrival_s
             intr = frame.intrinsics
@@ -376,19 +406,15 @@ class RobotBaseSource:
             self._handle(sample)
 
     def _handle(self, sample: Any) -> None:
-        """Hold telemetry until the heartbeat clock has settled (two bursts, ~1.6 s after connecting),
+        """Hold telemetry until the heartbeat clock has settled (two bursts, ~1.6 s after connecting:
+        one min-RTT heartbeat alone is off by its asymmetry, ~1 ms),
         then write it mapped: stamped by its arrival instead, the first second of every trial was off
         by the BLE delay (~4 ms), more than the 1 ms the rig keeps."""
-        if not self._clock_settled() and len(self._held) < MAX_HELD_TELEMETRY:
+        if not self.clock.settled(2) and len(self._held) < MAX_HELD_TELEMETRY:
             self._held.append(sample)
             return
         self._release_held()
         self._write_telemetry(sample)
-
-    def _clock_settled(self) -> bool:
-        """Two bursts in the current segment: one min-RTT heartbeat alone is off by its asymmetry (~1 ms)."""
-        segments = self.clock.sync.segments if self.clock.sync.synchronised else []
-        return bool(segments) and segments[-1].n_points >= 2
 
     def _release_held(self) -> None:
         held, self._held = self._held, []
