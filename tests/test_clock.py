@@ -196,6 +196,34 @@ def test_usb_stall_is_not_a_reset() -> None:
     assert np.max(np.abs(err)) < 1e-3
 
 
+def test_a_backlog_of_late_frames_is_not_a_reset() -> None:
+    """2 s of frames all 80 ms late (a render backlog, a loaded host) agree with each other: they
+    used to start a segment 80 ms late and another on the way back (the L515's 8 segments)."""
+    clock = DeviceClock(offset_s=37.25, drift_ppm=30.0)
+    stamps, truth = make_stamps(clock, TransportDelay(0.0012, 0.001, seed=13), 40.0)
+    late = [StampSample(s.device_s, s.host_receive_s + 0.08) if 20.0 <= t - 5000.0 < 22.0 else s
+            for s, t in zip(stamps, truth)]
+    sync = ClockSync(stamp_config())
+    online = []
+    for s in late:
+        sync.add(s)
+        online.append(float(sync.to_host(s.device_s, s.host_receive_s)))
+    assert [s.reason for s in sync.segments] == ["start"] and sync.rejected == 0
+    assert np.max(np.abs(np.array(online)[30:] - truth[30:])) < 1e-3
+
+
+def test_a_forward_clock_step_is_still_a_jump() -> None:
+    """A stamp *earlier* than the envelope allows cannot be a delay: 0.2 s forward is a new segment."""
+    clock = DeviceClock(offset_s=10.0, drift_ppm=30.0)
+    stamps, truth = make_stamps(clock, TransportDelay(0.0012, 0.001, seed=14), 40.0)
+    stepped = [StampSample(s.device_s + 0.2, s.host_receive_s) if t - 5000.0 >= 25.0 else s
+               for s, t in zip(stamps, truth)]
+    sync = feed(stamp_config(), stepped)
+    assert [s.reason for s in sync.segments] == ["start", "jump"]
+    err = sync.to_host([s.device_s for s in stepped], [s.host_receive_s for s in stepped]) - truth
+    assert np.nanmax(np.abs(err)) < 1e-3
+
+
 def test_explicit_wrap_width_many_wraps() -> None:
     """A 24-bit µs counter wraps every 16.8 s: six wraps in 100 s, one segment."""
     wrap = 2**24 * 1e-6

@@ -120,6 +120,16 @@ def test_the_l515_clock_fit_has_no_spurious_resets_on_a_clean_run(recorded) -> N
     assert abs(sync.segments[0].drift_ppm - L515_CLOCK["drift_ppm"]) < 200.0
 
 
+def test_the_score_says_why_the_lidar_lags_the_uwb(recorded) -> None:
+    from rig.recording import RecordingInfo, read_info
+    from rig.score.chain import lag_note
+
+    note = lag_note(read_info(recorded["path"]))  # type: ignore[arg-type]
+    assert "abdomen moves 0.25 s after the chest" in note  # the scene's BreathingConfig.abdomen_lag_s
+    lab = lag_note(RecordingInfo(path=recorded["path"]))  # type: ignore[arg-type]
+    assert "chest" in lab and "simulated" not in lab
+
+
 def _frame(device_s: float, metadata: dict[str, int]) -> L515DepthFrame:
     return L515DepthFrame(depth=np.zeros((2, 2), np.uint16), depth_unit_m=0.00025,
                           intrinsics=Intrinsics(2, 2, 1.0, 1.0, 0.5, 0.5, "none", (0.0,) * 5),

@@ -62,6 +62,8 @@ class ScoreReport:
     uwb_targets: int
     pairs: list[PairScore]
     warnings: list[str] = field(default_factory=list)
+    lag_note: str = ""
+    """Why the LiDAR waveform runs later than the UWB one (see :func:`lag_note`)."""
 
     def to_json(self) -> dict[str, Any]:
         def clean(value: Any) -> Any:
@@ -160,7 +162,31 @@ def score_matched(path: str | Path, matched: MatchedRespiration, config: ScoreCo
         warnings.append(f"{len(lidar.targets)} LiDAR targets but {len(radar)} UWB reflectors; unpaired ones are not scored")
     scores = [_score_pair(lidar.targets[li], radar[ui], li, ui, config) for li, ui in matched.pairs]
     return ScoreReport(path=str(path), overlap_s=matched.overlap_s, association=matched.rule,
-                       lidar_targets=len(lidar.targets), uwb_targets=len(radar), pairs=scores, warnings=warnings)
+                       lidar_targets=len(lidar.targets), uwb_targets=len(radar), pairs=scores, warnings=warnings,
+                       lag_note=lag_note(recording.read_info(Path(path))))
+
+
+def lag_note(info: recording.RecordingInfo) -> str:
+    """The LiDAR–UWB lag is physics, not timing: say so, with the scene's own number in simulation.
+
+    Measured (``rig bench sync --end-to-end``): every stream's log_time is within 1 ms of the true
+    capture time, and both band-passes are zero-phase (``sosfiltfilt``), so neither timestamps nor
+    filter group delay make the 0.1–0.2 s. The radar ranges the chest (the reflector nearest it);
+    the LiDAR's y(t) = ICP − MICP comes from the chest *and abdomen* RoI, and the abdomen moves
+    later than the chest in thoraco-abdominal breathing. A 40 s simulated trial: the scene's
+    abdomen lags its chest by 0.25 s (ratio 0.8), chest + w·abdomen lags the chest by 0.04 s
+    (w = 0.25) to 0.16 s (w = 2); the score measured 0.09 s. (Before the L515 clock fix, late
+    depth log_times added 20–60 ms: the 0.12–0.18 s of the demo.)
+    """
+    people = info.metadata.get("scene", {}).get("people")
+    lags = sorted({round(float(p["breathing"]["abdomen_lag_s"]), 3) for p in people or []
+                   if isinstance(p, dict) and isinstance(p.get("breathing"), dict)
+                   and isinstance(p["breathing"].get("abdomen_lag_s"), (int, float))})
+    scene = (f"; in this simulated scene the abdomen moves {', '.join(f'{v:g}' for v in lags)} s after the chest"
+             if lags else "")
+    return ("a positive lag is expected: the radar sees the chest, the LiDAR's RoI the chest and the abdomen, "
+            "which moves later than the chest" + scene + ", so LiDAR lags by a fraction of that; "
+            "timestamps (sync error < 1 ms) and the zero-phase filters add none")
 
 
 def _score_pair(target: TargetResult, radar: UwbRespiration, li: int, ui: int, config: ScoreConfig) -> PairScore:

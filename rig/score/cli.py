@@ -99,4 +99,6 @@ def _print_report(report: ScoreReport, stored: bool) -> None:
     console.print(table)
     for warning in report.warnings:
         console.print(f"warning: {warning}")
+    if report.lag_note:
+        console.print(f"lag: {report.lag_note}")
     console.print(f"wrote {score_path(Path(report.path))}" + ("; scores stored in the catalog" if stored else ""))
