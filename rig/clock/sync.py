@@ -19,8 +19,11 @@ The model is piecewise: a clock reset, reboot or jump starts a new
 misses the current model by more than ``jump_tolerance_s`` (probes 5 ms plus
 half its round trip: an asymmetric delay cannot move an NTP offset further
 than that, so a min-RTT burst beyond it is proof of a jump; stamps 50 ms).
+A stamp that arrives *late* by less than ``max_delay_s`` is a slow transfer,
+not a suspect (envelope fits: the envelope lies below it anyway).
 Jumps smaller than the tolerance are not detected; for stamps they bend the
-envelope (a backward one is ignored until the window forgets the old points).  Suspects are
+envelope (a backward one, up to ``max_delay_s``, is ignored until the window
+forgets the old points).  Suspects are
 held back; ``confirm_count`` consecutive suspects that agree with each other
 start a new segment, anything else drops them (USB stalls and late frames).
 Counters that wrap (``wrap_period_s``) are unwrapped against the model's
@@ -77,7 +80,7 @@ class ClockConfig:
     burst_window_s: float = 1.0  # … 64 ms apart; a probe later than this starts a new burst
     max_round_trip_s: float = 0.25  # a burst whose best probe took longer is discarded
     refit_interval_s: float = 1.0  # stamps: refit the envelope at most this often
-    min_drift_span_s: float = 2.0  # below this span the drift is held, only the offset fit
+    min_drift_span_s: float = 10.0  # below this span the drift is held at the prior, only the offset fit (see refit)
     max_drift_ppm: float = 1000.0  # fitted drift is clamped to ± this
     drift_prior_ppm: float = 100.0  # Huber fits: sigma of the drift prior (crystal tolerance)
     jump_threshold_s: float | None = None  # miss that makes a point suspect (probes 5 ms, stamps 50 ms)
@@ -262,7 +265,14 @@ class _SegmentState:
             self.refit()
 
     def refit(self) -> None:
-        """Fit the window; hold the drift at the prior while the span is too short to tell."""
+        """Fit the window; hold the drift at the prior while the span is too short to tell.
+
+        Why 10 s: a slope from a few seconds of points is off by their scatter over the span
+        (0.3 ms / 1.5 s = 200 ppm), and the newest sample sits half a span from the centre, so
+        an online fit at 2–5 s put samples 0.8–1.1 ms off (end-to-end bench); the robust scale of
+        a handful of points is too small for the Huber fit's drift prior to catch that. A held
+        drift errs by the crystal's own drift over the span instead (30 ppm × 10 s = 0.3 ms).
+        """
         if not len(self._points):
             return
         device, host, half_round_trip = self._points.columns()
@@ -406,7 +416,7 @@ class ClockSync:
             miss = point.host_s - float(seg.fit.to_host(device))
         else:
             miss = point.host_s - seg.host_last_s - (device - seg.device_last_s) * (1.0 + seg.prior_drift)
-        if abs(miss) <= self.config.jump_tolerance_s + point.half_round_trip_s:
+        if abs(miss) <= self.config.jump_tolerance_s + point.half_round_trip_s or self._late_stamp(miss):
             if self._suspects:
                 self.rejected += len(self._suspects)
                 self._suspects = []
@@ -414,6 +424,16 @@ class ClockSync:
             return
         self._suspects.append(point)
         self._confirm_jump()
+
+    def _late_stamp(self, miss_s: float) -> bool:
+        """A stamp arriving later than the model expects, by less than ``max_delay_s``: a slow
+        transfer (a loaded host, a USB hiccup), never evidence of a jump. A run of such frames
+        agreeing with each other is a backlog, and starting a segment on it put the clock a
+        backlog late until the next "jump" back (the L515's spurious resets). The envelope lies
+        below it, so accepting it costs nothing; a backward clock step smaller than ``max_delay_s``
+        goes undetected, as for any one-way stamp."""
+        return self.config.source == "stamps" and self.config.stamp_fit == "envelope" and (
+            0.0 < miss_s <= self.config.max_delay_s)
 
     def _confirm_jump(self) -> None:
         """Start a segment when the newest suspects agree with each other; else age them out."""

@@ -24,6 +24,7 @@ from typing import Any
 
 from protocols.api import TrialConditions
 from rig import connect
+from rig.clock import ClockConfig
 from rig.device_set import DeviceSet, SearchPlaces
 from rig.errors import RigError
 from rig.loop_thread import LoopThread
@@ -93,6 +94,7 @@ class RecordingSession:
         self._closers.append(("device loop", self.loop.stop))
         self.places = self.loop.run(self._enter_device_set(), OPEN_TIMEOUT_S, "opening the device set")
         self._closers.append(("device set", self._exit_device_set))
+        self._record_truth()
         self._open_l515()
         self._open_x4m05()
         self._open_robot_base()
@@ -107,12 +109,20 @@ class RecordingSession:
     def _exit_device_set(self) -> None:
         self.loop.run(self._device_set_exit.aclose(), OPEN_TIMEOUT_S, "closing the device set")
 
+    def _record_truth(self) -> None:
+        """Simulation only: the device set writes each message's true capture time (rig.record.truth);
+        it stops after the readers, so every recorded message has its truth."""
+        record_truth = getattr(self.device_set, "record_truth", None)
+        if self.device_set.simulated and record_truth is not None:
+            self._closers.append(("sim truth", record_truth(self.recorder).stop))
+
     def _open_l515(self) -> None:
         assert self.places is not None
         driver = connect.open_l515(self.places, self.profile, color=self.config.conditions.color)
         self._closers.append(("l515", driver.stop))
         self._devices["l515"] = connect.l515_metadata(driver)
-        self.l515 = L515Source(self.recorder, driver)
+        self.l515 = L515Source(self.recorder, driver, ClockConfig(
+            device="l515", source="stamps", fixed_latency_s=self.profile.lidar.arrival_latency_s))
         self._closers.append(("l515 reader", self.l515.stop))
         self.recorder.add_stats_source("l515", self.l515.stats)
 
