@@ -260,7 +260,7 @@ def test_a_report_into_an_unwritable_folder_is_one_line(tmp_path: Path, capsys, 
     with Archive(root) as arch:
         session = arch.create_session("P07", "seated")
     assert cli.main(["report", session.id, "--root", str(root), "-o", "/proc/report"]) == 2
-    assert "/proc/report: cannot write the report there" in _one_line_error(capsys)
+    assert "/proc/report: cannot create the report folder" in _one_line_error(capsys)
     assert cli.main(["report", session.id, "--root", str(tmp_path / "nowhere")]) == 2
     assert "no archive" in _one_line_error(capsys) and not (tmp_path / "nowhere").exists()
 

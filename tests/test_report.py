@@ -227,13 +227,13 @@ def test_translations_come_with_the_odometry_and_the_difference_on_its_own_panel
 
 
 def _degrade(trial: Trial) -> Trial:
-    quality = {"depth_hz": 14.2, "depth_nominal_hz": 30.0, "driver_dropped": 317}
-    changes = {"status": "degraded", "reason": "depth 14.2 Hz of 30 Hz nominal"}
-    has_field = "quality" in {f.name for f in dataclasses.fields(Trial)}
-    degraded = dataclasses.replace(trial, **changes, **({"quality": quality} if has_field else {}))
-    if not has_field:  # before the data-quality gates' branch: the attribute the report reads
-        object.__setattr__(degraded, "quality", quality)
-    return degraded
+    """The trial as the quality gates catalogue one whose depth stream came in at half rate."""
+    from rig.quality import StreamQuality, TrialQuality
+
+    reason = "depth 14.2 Hz of 30 Hz nominal (47 %)"
+    depth = StreamQuality("depth", "/lidar/depth", 30.0, delivered=356, window_s=25.0, drops={"driver queue": 317})
+    quality = {**TrialQuality(streams=[depth]).to_json(), "status": "degraded", "reasons": [reason]}
+    return dataclasses.replace(trial, status="degraded", reason=reason, quality=quality)
 
 
 def test_a_degraded_trial_is_marked_and_left_out_of_pooled_numbers_unless_asked(built, monkeypatch):
@@ -263,9 +263,10 @@ def test_a_degraded_trial_is_marked_and_left_out_of_pooled_numbers_unless_asked(
     assert "respiration_speed_5" in {s["figure"] for s in excluded["plotted"]}  # its own figures stay
     text = (folder / "index.html").read_text()
     row = re.search(r'<tr class="degraded"><td class="text">speed_5</td>.*?</tr>', text).group(0)
-    assert "DEGRADED" in row and "depth 14.2 Hz of 30 Hz nominal" in row and "driver dropped 317" in row
+    assert "DEGRADED" in row and "depth 14.2 Hz of 30 Hz nominal" in row and "depth 14.2/30 Hz (317 dropped)" in row
     trial = next(t for t in excluded["trials"] if t["trial"] == "speed_5")
-    assert trial["status"] == "degraded" and trial["quality"]["driver_dropped"] == 317 and not trial["pooled"]
+    assert trial["status"] == "degraded" and not trial["pooled"]
+    assert trial["quality"]["streams"][0]["drops"] == {"driver queue": 317}
 
 
 def test_computed_scores_agree_with_rig_score(built):

@@ -77,9 +77,25 @@ def render_capture(scene: Any, job: RenderJob) -> Capture:
     raw = job.depth.to_raw(np.asarray(rendered.depth_m, np.float32))
     rgb = None
     if job.color is not None:
-        seen = scene.render(job.color, job.t, ideal=True, pose=job.world_from_device)
-        rgb = np.ascontiguousarray(color_image(np.asarray(seen.depth_m), np.asarray(seen.instances)))
+        coarse, k = coarse_color_model(job.color)
+        seen = scene.render(coarse, job.t, ideal=True, pose=job.world_from_device)
+        rgb = color_image(np.asarray(seen.depth_m), np.asarray(seen.instances))
+        rgb = np.ascontiguousarray(np.repeat(np.repeat(rgb, k, axis=0), k, axis=1)[:job.color.height, :job.color.width])
     return Capture(raw, rgb, rendered.truth, time.perf_counter() - t0)
+
+
+COLOR_RENDER_WIDTH = 320
+"""Widest colour image ray-cast; larger modes are cast on a coarser grid of the same field of view and
+enlarged. A 1280×720 cast per frame is 12 depth frames' work, which held the simulated L515 at 16 Hz with
+colour on; the colour stream only encodes depth and people (:func:`~drivers.l515.simulator.color_image`)."""
+
+
+def coarse_color_model(model: SensorModel) -> tuple[SensorModel, int]:
+    """The colour camera with pixels ``k`` times larger (``k`` = 1 up to 320 px wide), and ``k``."""
+    from drivers.l515.simulator import color_model
+
+    k = max(1, -(-model.width // COLOR_RENDER_WIDTH))
+    return (model, 1) if k == 1 else (color_model(-(-model.width // k), -(-model.height // k)), k)
 
 
 class InProcessRenderer:

@@ -113,8 +113,15 @@ def _people(entry: TrialEntry) -> str:
 
 
 def _quality(entry: TrialEntry) -> str:
+    """What each stream delivered, and why the trial is degraded if it is (the catalog's measured numbers)."""
+    from rig.quality import TrialQuality, describe_streams
+
     quality = entry.quality
-    return "; ".join(f"{readable_key(k)} {readable_value(v)}" for k, v in quality.items()) if quality else "–"
+    if not quality:
+        return "–"
+    delivered = describe_streams(TrialQuality.from_json(quality))
+    reasons = quality.get("reasons") or []
+    return "; ".join([delivered, *reasons]) if delivered else "; ".join(reasons) or "–"
 
 
 def _trials_table(entries: list[TrialEntry], session_conditions: dict[str, Any]) -> list[str]:
