@@ -260,6 +260,7 @@ def _add_record(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--color", action="store_true", help="also record the L515 colour camera on /lidar/color")
     p.add_argument("--participant", default="S01", help="participant pseudonym for the trial metadata")
     p.add_argument("--seed", type=int, default=1, help="scene seed (simulation only)")
+    p.add_argument("--no-live", action="store_true", help="don't serve the streams on the live Foxglove WebSocket")
 
     def run(args: argparse.Namespace) -> int:
         from rig.record.free_running import cli_record
@@ -352,11 +353,28 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the plan and every limit it checks; move nothing")
     p.add_argument("--yes", action="store_true", help="answer operator prompts automatically")
     p.add_argument("--resume", metavar="SESSION", help="continue an interrupted session; finished trials are skipped")
+    p.add_argument("--no-live", action="store_true", help="don't serve the trials on the live Foxglove WebSocket")
 
     def run(args: argparse.Namespace) -> int:
         from rig.run_cli import cli_run
 
         return cli_run(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    p = command(sub, "replay", help="serve recordings on the live Foxglove WebSocket at real time × R (like ros2 bag play)")
+    p.add_argument("files", nargs="+", metavar="FILE",
+                   help=".mcap recordings played together in log_time order (e.g. trial.mcap trial.pipeline.mcap)")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed, × real time (default 1)")
+    p.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
+    p.add_argument("--port", type=int, default=None, help="TCP port (default: the rig profile's [live] port)")
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.live.replay import cli_replay
+
+        return cli_replay(args)
 
     p.set_defaults(func=run)
 
@@ -378,6 +396,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_resync,
     _add_report,
     _add_run,
+    _add_replay,
 ]
 
 

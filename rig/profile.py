@@ -144,12 +144,22 @@ class QualityProfile:
 
 
 @dataclass(frozen=True)
+class LiveProfile:
+    """The live view (:mod:`rig.live.server`): a Foxglove WebSocket serving every recorded stream."""
+
+    host: str = key("127.0.0.1", "address the Foxglove WebSocket listens on (127.0.0.1: this laptop only)")
+    port: int = key(8765, "its TCP port (8765: Foxglove's default; 0: any free port, printed at start)",
+                    Bound(0, 65535, ""))
+
+
+@dataclass(frozen=True)
 class ArchiveProfile:
     root: str | None = key(None, "archive root (relative to this file's folder); unset: $RIG_RECORDINGS or ./recordings")
 
 
 SECTIONS: dict[str, type] = {"lidar": LidarProfile, "radar": RadarProfile, "robot_base": RobotBaseProfile,
-                             "geometry": GeometryProfile, "quality": QualityProfile, "archive": ArchiveProfile}
+                             "geometry": GeometryProfile, "quality": QualityProfile, "live": LiveProfile,
+                             "archive": ArchiveProfile}
 
 
 @dataclass(frozen=True)
@@ -164,6 +174,7 @@ class RigProfile:
     robot_base: RobotBaseProfile = field(default_factory=RobotBaseProfile)
     geometry: GeometryProfile = field(default_factory=GeometryProfile)
     quality: QualityProfile = field(default_factory=QualityProfile)
+    live: LiveProfile = field(default_factory=LiveProfile)
     archive: ArchiveProfile = field(default_factory=ArchiveProfile)
 
     @property
@@ -264,6 +275,8 @@ def _check_section(where: str, made: Any) -> None:
                 raw = b""
             if len(raw) != 32:
                 raise RigError(f"{where} pairing_key: expected 64 hex digits (32 bytes)")
+    if isinstance(made, LiveProfile) and (made.host != made.host.strip() or any(c.isspace() for c in made.host)):
+        raise RigError(f"{where} host = {made.host!r}: expected an address or host name without spaces")
     if isinstance(made, LidarProfile):
         if (made.width, made.height) not in ((320, 240), (640, 480), (1024, 768)):
             raise RigError(f"{where} width × height = {made.width}×{made.height}: expected 320×240, 640×480 or 1024×768")
@@ -395,6 +408,6 @@ def with_found(profile: RigProfile, *, lidar_serial: str | None = None, radar_po
 
 
 __all__ = ["RigProfile", "LidarProfile", "RadarProfile", "RobotBaseProfile", "GeometryProfile", "QualityProfile",
-           "ArchiveProfile",
+           "LiveProfile", "ArchiveProfile",
            "SAFETY", "find_profile", "load_profile", "parse_profile", "builtin_profile", "render_profile",
            "with_found", "profile_search_path", "describe_search", "ENV_PROFILE"]

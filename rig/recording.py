@@ -21,7 +21,7 @@ import json
 import logging
 import struct
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -92,7 +92,9 @@ class RecordingWriter:
     or :meth:`write_proto` (any protobuf message class).
     """
 
-    def __init__(self, path: str | Path | BinaryIO, chunk_size: int = CHUNK_SIZE) -> None:
+    def __init__(self, path: str | Path | BinaryIO, chunk_size: int = CHUNK_SIZE,
+                 wrap: Callable[[Writer], Any] | None = None) -> None:
+        """``wrap`` may wrap the mcap Writer (same methods): the recorder's tap sees every record as written."""
         self.path = Path(path) if isinstance(path, (str, Path)) else None
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -103,6 +105,8 @@ class RecordingWriter:
         else:
             self._stream = path  # type: ignore[assignment]
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        if wrap is not None:
+            self._writer = wrap(self._writer)
         self._writer.start(profile=PROFILE, library="lidar-rig")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

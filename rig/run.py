@@ -17,6 +17,9 @@ The flow (:func:`run_protocol`):
    (:mod:`rig.score`), gated again on its tracking and RoI, and the scores stored. A trial outside
    the rig profile's ``[quality]`` limits is catalogued ``degraded`` with the reasons.
 
+With ``live`` (``rig run``, unless ``--no-live``) one Foxglove WebSocket (:mod:`rig.live.server`) serves every
+trial's streams while they are recorded; it listens before anything is created and stays up for the session.
+
 Ctrl-C, SIGTERM, a lost device or any error: the base is stopped first, then the trial is marked
 aborted in its file (an event and ``outcome`` metadata) and in the catalog, and everything recorded
 is kept; the shutdown cannot be interrupted by a second Ctrl-C.
@@ -34,7 +37,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from protocols import get_protocol
 from protocols.api import (
@@ -55,9 +58,13 @@ from rig.device_set import DeviceSet, LabDeviceSet
 from rig.errors import RigError
 from rig.format import topics
 from rig.interrupts import OperatorAbort, deferred_interrupts, reason_of, sigterm_as_abort
+from rig.live.server import live_view
 from rig.outputs import atomic_output
 from rig.record.motion import ProfileTask
 from rig.record.session import RecordingSession, SessionConfig
+
+if TYPE_CHECKING:
+    from rig.live.server import LiveServer
 
 log = logging.getLogger(__name__)
 
@@ -207,8 +214,10 @@ class LiveRig:
     """:class:`protocols.api.RigAPI` that records: one archive session, one recording per trial."""
 
     def __init__(self, archive: Archive, session_id: str, protocol: str, participants: Sequence[str], plan: Plan,
-                 seed: int, console: OperatorConsole, hooks: RunHooks, device_set: DeviceSet, limits: Limits) -> None:
+                 seed: int, console: OperatorConsole, hooks: RunHooks, device_set: DeviceSet, limits: Limits,
+                 live: "LiveServer | None" = None) -> None:
         self.archive = archive
+        self.live = live
         self.device_set = device_set
         self.plan_limits = limits
         self.session = archive.session(session_id)
@@ -287,7 +296,7 @@ class LiveRig:
         envelope = self.plan_limits.envelope_m(planned.motions[0]) if planned.motions else (-0.02, 0.02)
         recording = RecordingSession(self.device_set, SessionConfig(
             output=path, conditions=made, trial_metadata={"protocol": self.protocol, "session": self.session.id},
-            planned_s=planned.duration_s, seed=self.seed + index, travel_limits_m=envelope))
+            planned_s=planned.duration_s, seed=self.seed + index, travel_limits_m=envelope, live=self.live))
         trial = LiveTrial(self, made, recording, planned.duration_s)
         self._current = trial
         error: BaseException | None = None
@@ -478,13 +487,13 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
                  overrides: dict[str, Any] | None = None, root: Path | str | None = None, assume_yes: bool = True,
                  dry_run: bool = False, resume: str | None = None, hooks: RunHooks | None = None,
                  quiet: bool = False, rig: str | Path | None = None,
-                 device_set: DeviceSet | None = None) -> SessionResult:
+                 device_set: DeviceSet | None = None, live: bool = False) -> SessionResult:
     """Plan, check, record, score and catalog one protocol session (see the module docstring).
 
     The devices are ``device_set``, else the simulated set (``sim``) or the lab's from the rig
     profile (``rig``: ``--rig``). ``overrides`` are ``--set`` values (text, or typed values from
     Python). A KeyboardInterrupt (Ctrl-C, SIGTERM) ends the session after the current trial is
-    shut down and is re-raised.
+    shut down and is re-raised. ``live``: serve the trials on the profile's ``[live]`` WebSocket.
     """
     spec = get_protocol(name)
     participants = check_participants([participant] if isinstance(participant, str) else list(participant),
@@ -512,14 +521,14 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
     check_disk(plan, archive_root)
     device_set.check_present()
     archive = archive or Archive(archive_root)
-    with archive:
+    with live_view(profile, live, console.note) as live_server, archive:
         session_id = resume or archive.create_session(
             participants[0], name, {"participants": list(participants), "params": params_json(params)},
             devices=["lidar:l515", "uwb:x4m05", "robot_base"],
             notes=f"{device_set.source} rig, profile {profile.name} ({profile.source})").id
         result.session_id = session_id
         rig_api = LiveRig(archive, session_id, name, participants, plan, params.seed, console, hooks or RunHooks(),
-                          device_set, limits)
+                          device_set, limits, live_server)
         console.note(f"session {session_id} in {archive.root}")
         try:
             with archive.lock_session(session_id), sigterm_as_abort():

@@ -7,7 +7,8 @@ within the rig profile's limits, checked like a protocol's plan before anything 
 Stopping: the base first, then the readers, then the file, properly closed; a second
 Ctrl-C during that shutdown is remembered, not obeyed. Then the recording's data-quality verdict
 (:mod:`rig.quality`, the rig profile's ``[quality]`` limits) is printed: a degraded recording
-exits 1.
+exits 1. Unless ``--no-live``, every stream is served on a Foxglove WebSocket while it is recorded
+(:mod:`rig.live.server`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from protocols.api import BackAndForthProfile, Limits, Person, PlannedTrial, TrialConditions, check_plan
 from rig.archive import validate_pseudonym
@@ -28,6 +30,9 @@ from rig.record.motion import ProfileTask
 from rig.record.recorder import RecordSummary
 from rig.quality import catalog_json, describe_streams, judge, measure_session
 from rig.record.session import RecordingSession, SessionConfig
+
+if TYPE_CHECKING:
+    from rig.live.server import LiveServer
 
 POLL_S = 0.25
 SIGNAL_REASONS = {"SIGINT": "Ctrl-C", "SIGTERM": "SIGTERM"}
@@ -75,8 +80,10 @@ def check_free_running(run: FreeRunning, limits: Limits) -> tuple[float, float]:
 
 
 def record_free_running(device_set: DeviceSet, run: FreeRunning,
-                        on_started: Callable[[RecordingSession], None] | None = None) -> tuple[RecordSummary, str | None]:
-    """Record until the duration, a failure, Ctrl-C or SIGTERM; returns the summary and the interruption (or None)."""
+                        on_started: Callable[[RecordingSession], None] | None = None,
+                        live: "LiveServer | None" = None) -> tuple[RecordSummary, str | None]:
+    """Record until the duration, a failure, Ctrl-C or SIGTERM (served on ``live`` while it records);
+    returns the summary and the interruption (or None)."""
     limits = Limits.of_profile(device_set.profile, device_set.profile.robot_base.min_clearance_m)
     envelope = check_free_running(run, limits)
     if run.output.exists():
@@ -84,7 +91,7 @@ def record_free_running(device_set: DeviceSet, run: FreeRunning,
     device_set.check_present()
     session = RecordingSession(device_set, SessionConfig(
         output=run.output, conditions=run.conditions(), trial_metadata={"protocol": "free-running"},
-        planned_s=run.duration_s, seed=run.seed, travel_limits_m=envelope))
+        planned_s=run.duration_s, seed=run.seed, travel_limits_m=envelope, live=live))
     mover: ProfileTask | None = None
 
     def on_signal(name: str) -> None:
@@ -159,7 +166,10 @@ def cli_record(args: argparse.Namespace) -> int:
         console.print(f"recording to {output} {until}: all devices streaming ({device_set.source}, profile "
                       f"{device_set.profile.name})", soft_wrap=True)
 
-    summary, interrupted = record_free_running(device_set, run, on_started=on_started)
+    from rig.live.server import live_view
+
+    with live_view(device_set.profile, not args.no_live, lambda line: console.print(line, soft_wrap=True)) as live:
+        summary, interrupted = record_free_running(device_set, run, on_started=on_started, live=live)
     if not summary.path.exists():
         print(f"rig: {interrupted} before recording started; nothing was written", file=sys.stderr)
         return 130
@@ -176,7 +186,7 @@ def cli_record(args: argparse.Namespace) -> int:
     if args.json:
         strict_json.emit({"path": str(summary.path), "seconds": summary.seconds, "messages": summary.messages,
                           "dropped": summary.dropped, "bytes_written": summary.bytes_written,
-                          "interrupted": interrupted or None,
+                          "interrupted": interrupted or None, "live_url": live.url if live is not None else None,
                           "quality": catalog_json(measured, verdict, started[0].profile.quality)
                           if verdict is not None and measured is not None else None})
     if interrupted:

@@ -10,6 +10,11 @@ that much, and writes ``/rig/stats`` once a second. A failing disk (ENOSPC,
 EIO) stops the writer cleanly: the trial is told to stop and what was flushed
 stays readable (``rig recover``).
 
+Taps (:meth:`Recorder.add_tap`): every message the writer writes, with its channel's schema,
+encoding and metadata as written, is offered to each tap on the writer thread. A tap must
+return at once (the live view enqueues into a bounded queue and drops when full): the
+recording never waits for a viewer.
+
 Times (docs/recording-format.md): ``log_time`` is the capture time on the host
 timeline (``time.monotonic_ns()`` plus a UNIX-epoch offset fixed at the start
 of the trial), ``publish_time`` the device's own clock.
@@ -24,10 +29,10 @@ import shutil
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from rig.errors import RigError
 from rig.format import FORMAT_VERSION, schemas, topics
@@ -117,6 +122,70 @@ class _Pending:
     topic: str
     log_time_ns: int
     write: WriteOp
+
+
+@dataclass(frozen=True, eq=False)
+class TapChannel:
+    """One channel of the recording as registered: enough to re-publish its messages byte for byte."""
+
+    id: int
+    topic: str
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    """``protobuf`` (data: a FileDescriptorSet), ``jsonschema``, or empty for a schemaless channel."""
+    schema_data: bytes
+    metadata: Mapping[str, str]
+
+
+@dataclass(frozen=True)
+class TapMessage:
+    """One message exactly as written into the MCAP."""
+
+    channel: TapChannel
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes
+
+
+class RecordTap(Protocol):
+    """A subscriber to the recorder's written messages."""
+
+    def offer(self, message: TapMessage) -> None:
+        """Called on the writer thread: must return at once (enqueue or drop), never wait."""
+
+
+class _TappedWriter:
+    """Wraps the mcap Writer inside the RecordingWriter: every schema, channel and message is seen as written,
+    whichever RecordingWriter method (or later addition) wrote it."""
+
+    def __init__(self, inner: Any, deliver: Callable[[TapMessage], None]) -> None:
+        self._inner = inner
+        self._deliver = deliver
+        self._schemas: dict[int, tuple[str, str, bytes]] = {}
+        self._channels: dict[int, TapChannel] = {}
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema_id = self._inner.register_schema(name=name, encoding=encoding, data=data)
+        self._schemas[schema_id] = (name, encoding, bytes(data))
+        return schema_id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
+                         metadata: dict[str, str] | None = None) -> int:
+        channel_id = self._inner.register_channel(topic=topic, message_encoding=message_encoding,
+                                                  schema_id=schema_id, metadata=metadata or {})
+        name, encoding, data = self._schemas.get(schema_id, ("", "", b""))
+        self._channels[channel_id] = TapChannel(channel_id, topic, message_encoding, name, encoding, data,
+                                                dict(metadata or {}))
+        return channel_id
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
+        self._inner.add_message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,
+                                sequence=sequence)
+        self._deliver(TapMessage(self._channels[channel_id], int(log_time), int(publish_time), data))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
 
 
 class Stream:
@@ -220,6 +289,8 @@ class Recorder:
         self._stream_file: Any = None
         self._start_mono_ns = 0
         self._closed = False
+        self._taps: tuple[RecordTap, ...] = ()
+        self.tap_errors = 0
         self._control = self.stream("rig", 1024)
 
     # -- timeline ---------------------------------------------------------------------------
@@ -244,6 +315,23 @@ class Recorder:
         """Device counters (driver drops, simulator skips) included in every /rig/stats message."""
         self._stats_sources[name] = source
 
+    def add_tap(self, tap: RecordTap) -> None:
+        """Offer every message written from now on to ``tap`` (see :class:`RecordTap`)."""
+        self._taps = (*self._taps, tap)
+
+    def remove_tap(self, tap: RecordTap) -> None:
+        self._taps = tuple(t for t in self._taps if t is not tap)
+
+    def _offer(self, message: TapMessage) -> None:
+        """On the writer thread: a failing tap is counted and logged, never allowed to stop the recording."""
+        for tap in self._taps:
+            try:
+                tap.offer(message)
+            except Exception:  # noqa: BLE001 - a viewer's bug must not cost the trial
+                self.tap_errors += 1
+                if self.tap_errors == 1:
+                    log.exception("recorder tap %r failed (counted; further failures not logged)", tap)
+
     def start(self) -> "Recorder":
         """Check the destination, open the file and start the writer thread."""
         expected = self.config.expected_bytes_per_s * (self.expected_duration_s or 0.0)
@@ -255,7 +343,8 @@ class Recorder:
         except OSError as exc:
             raise RigError(f"{self.path}: cannot write recording: {exc.strerror or exc}") from None
         try:
-            self._writer = RecordingWriter(self._stream_file, chunk_size=self.config.chunk_size)
+            self._writer = RecordingWriter(self._stream_file, chunk_size=self.config.chunk_size,
+                                           wrap=lambda inner: _TappedWriter(inner, self._offer))
             self._stream_file.flush()
         except OSError as exc:
             self._stream_file.close()

@@ -20,7 +20,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from protocols.api import TrialConditions
 from rig import connect
@@ -30,6 +30,9 @@ from rig.errors import RigError
 from rig.loop_thread import LoopThread
 from rig.record.recorder import Recorder, RecorderConfig, RecordSummary
 from rig.record.sources import L515Source, RobotBaseSource, X4M05Source
+
+if TYPE_CHECKING:
+    from rig.live.server import LiveServer
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +57,8 @@ class SessionConfig:
     travel_limits_m: tuple[float, float] | None = None
     """The trial's travel envelope; narrows the profile's limits, never widens them."""
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    live: "LiveServer | None" = field(default=None, compare=False)
+    """The live view serving this recording (it may outlive it: one server spans a ``rig run`` session)."""
 
 
 class RecordingSession:
@@ -68,6 +73,9 @@ class RecordingSession:
         budget = (config.planned_s + 30.0) if config.planned_s is not None else UNTIL_STOPPED_BUDGET_S
         self.recorder = Recorder(config.output, config.recorder, expected_duration_s=budget,
                                  on_failure=self.request_stop)
+        if config.live is not None:
+            self.recorder.add_tap(config.live)
+            self.recorder.add_stats_source("live_view", config.live.stats)
         self.loop = LoopThread("rig-devices")
         self.places: SearchPlaces | None = None
         self.l515: L515Source | None = None
