@@ -34,7 +34,7 @@ from mcap.reader import make_reader
 
 from rig import cli
 from rig.errors import RigError
-from rig.format import topics
+from rig.format import schemas, topics
 from rig.live.server import ENV_PORT, LiveAddress, LiveServer, live_address
 from rig.profile import builtin_profile, parse_profile
 from rig.record.recorder import Recorder, RecorderConfig
@@ -454,7 +454,7 @@ def test_the_layout_shows_the_rig_topics() -> None:
     panels = layout["configById"]
     assert sorted(_leaves(layout["layout"])) == sorted(panels)
     kinds = {p.split("!")[0] for p in panels}
-    assert {"Image", "3D", "Plot", "Log"} <= kinds
+    assert {"Image", "3D", "Plot", "RosOut", "RawMessages"} <= kinds  # RosOut: the Log panel
     text = json.dumps(panels)
     for topic in (topics.DEPTH, topics.CALIBRATION, topics.TF, topics.ROBOT_TELEMETRY, topics.EVENTS,
                   topics.pipeline_output(0, "respiration"), topics.uwb_output(0, "respiration"),
@@ -466,3 +466,5 @@ def test_the_layout_shows_the_rig_topics() -> None:
               topics.pipeline_output(0, "rate"): "rate_bpm", topics.uwb_output(0, "rate"): "rate_bpm"}
     for topic, name in fields.items():
         assert f"{topic}.{name}" in plotted, topic
+    telemetry = {p.split(".", 1)[1] for p in plotted if p.startswith(topics.ROBOT_TELEMETRY + ".")}
+    assert telemetry and telemetry <= set(schemas.ROBOT_TELEMETRY["properties"])
