@@ -17,3 +17,11 @@ def no_collector_pauses():
     gc.freeze()
     yield
     gc.unfreeze()
+
+
+@pytest.fixture(autouse=True)
+def live_view_on_any_free_port(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`rig record` and `rig run` serve the live view by default on the profile's port (8765): in tests on any
+    free port instead ($RIG_LIVE_PORT, inherited by subprocesses), so two test runs on one machine, or a
+    Foxglove bridge left open, never collide on it."""
+    monkeypatch.setenv("RIG_LIVE_PORT", "0")
