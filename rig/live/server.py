@@ -255,20 +255,26 @@ class LiveServer:
 
 
 @contextlib.contextmanager
-def live_view(profile: RigProfile, enabled: bool, announce: Callable[[str], None]) -> Iterator[LiveServer | None]:
+def live_view(profile: RigProfile, enabled: bool,
+              announce: Callable[[str], None] | None = None) -> Iterator[LiveServer | None]:
     """The live view of ``rig record`` / ``rig run`` while the block runs (None with ``--no-live``): it listens
-    before any device starts, so a busy port fails before anything moves; ``announce`` gets the URL line."""
+    before any device starts, so a busy port fails before anything moves; ``announce`` gets :func:`url_line`."""
     if not enabled:
         yield None
         return
     server = LiveServer(live_address(profile)).start()
     try:
-        announce(f"live view: {server.url} (Foxglove: Open connection → Foxglove WebSocket; "
-                 "layout docs/foxglove-layout.json)")
+        if announce is not None:
+            announce(url_line(server))
         yield server
     finally:
         server.stop()
 
 
-__all__ = ["LiveServer", "LiveAddress", "live_address", "live_view", "make_channel", "channel_key",
+def url_line(server: LiveServer) -> str:
+    """What the operator is told: where to point Foxglove."""
+    return f"live view: {server.url} (Foxglove: Open connection → Foxglove WebSocket; layout docs/foxglove-layout.json)"
+
+
+__all__ = ["LiveServer", "LiveAddress", "live_address", "live_view", "url_line", "make_channel", "channel_key",
            "start_foxglove_server", "ENV_PORT"]

@@ -148,6 +148,7 @@ def cli_record(args: argparse.Namespace) -> int:
 
     from rig import strict_json
     from rig.archive import default_root
+    from rig.live.server import live_view, url_line
     from rig.run import choose_device_set
 
     device_set = choose_device_set(args.sim, args.rig)
@@ -161,14 +162,16 @@ def cli_record(args: argparse.Namespace) -> int:
     until = f"for {args.duration:g} s" if args.duration else "until Ctrl-C"
     started: list[RecordingSession] = []
 
+    live: LiveServer | None = None
+
     def on_started(session: RecordingSession) -> None:
         started.append(session)
+        if live is not None:
+            console.print(url_line(live), soft_wrap=True)
         console.print(f"recording to {output} {until}: all devices streaming ({device_set.source}, profile "
                       f"{device_set.profile.name})", soft_wrap=True)
 
-    from rig.live.server import live_view
-
-    with live_view(device_set.profile, not args.no_live, lambda line: console.print(line, soft_wrap=True)) as live:
+    with live_view(device_set.profile, not args.no_live) as live:  # announced once recording started
         summary, interrupted = record_free_running(device_set, run, on_started=on_started, live=live)
     if not summary.path.exists():
         print(f"rig: {interrupted} before recording started; nothing was written", file=sys.stderr)
