@@ -367,7 +367,7 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
     p = command(sub, "replay", help="serve recordings on the live Foxglove WebSocket at real time × R (like ros2 bag play)")
     p.add_argument("files", nargs="+", metavar="FILE",
                    help=".mcap recordings played together in log_time order (e.g. trial.mcap trial.pipeline.mcap)")
-    p.add_argument("--rate", type=float, default=1.0, help="playback speed, × real time (default 1)")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed, s of recording per s of real time (default 1; 2 plays twice as fast)")
     p.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
     p.add_argument("--port", type=int, default=None, help="TCP port (default: the rig profile's [live] port)")
 
