@@ -131,8 +131,8 @@ async def collect(url: str, wanted: dict[str, int], timeout_s: float) -> Receive
                 break
             try:
                 frame = await asyncio.wait_for(ws.recv(), left)
-            except asyncio.TimeoutError:
-                break
+            except (asyncio.TimeoutError, websockets.ConnectionClosed):
+                break  # the assertions say what was missing
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg["op"] == "advertise":
