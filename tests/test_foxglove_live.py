@@ -161,20 +161,20 @@ async def collect(url: str, wanted: dict[str, int], timeout_s: float) -> Receive
 
 # -- helpers ---------------------------------------------------------------------------------------
 class Rig:
-    """``python -m rig.cli ARGS`` in a subprocess on a free port; its stderr read on a thread."""
+    """``python -m rig.cli ARGS`` in a subprocess on a free port; its output (stdout and stderr) read on a thread."""
 
     def __init__(self, args: list[str]) -> None:
         env = {**os.environ, ENV_PORT: "0", "PYTHONPATH": str(REPO)}
         self.proc = subprocess.Popen([sys.executable, "-m", "rig.cli", *args], cwd=REPO, env=env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: queue.Queue[str] = queue.Queue()
-        self.stderr: list[str] = []
+        self.output: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
 
     def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.stderr.append(line)
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.output.append(line)
             self.lines.put(line)
 
     def url(self, timeout_s: float = 90.0) -> str:
@@ -183,7 +183,7 @@ class Rig:
             try:
                 line = self.lines.get(timeout=timeout_s)
             except queue.Empty:
-                raise AssertionError(f"no ws:// URL printed: {''.join(self.stderr)}") from None
+                raise AssertionError(f"no ws:// URL printed: {''.join(self.output)}") from None
             if (m := URL.search(line)) is not None:
                 return m.group(1)
 
