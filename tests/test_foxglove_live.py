@@ -426,6 +426,20 @@ def test_a_busy_port_is_one_line_naming_it_and_no_live(tmp_path: Path, monkeypat
     assert not (tmp_path / "x.mcap").exists()
 
 
+def test_replay_of_a_bad_file_or_rate_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    empty = tmp_path / "empty.mcap"
+    RecordingWriter(empty).close()
+    for argv, says in ((["replay", str(tmp_path / "nope.mcap")], "nope.mcap: no such file"),
+                       (["replay", str(junk)], "junk.mcap: not an MCAP file"),
+                       (["replay", str(empty)], "empty.mcap: no messages to replay"),
+                       (["replay", str(empty), "--rate", "0"], "--rate 0.0: must be a finite number > 0")):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("rig: error: ") and says in err[0], err
+
+
 def test_live_section_of_the_profile(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv(ENV_PORT, raising=False)
     sim = builtin_profile("sim")
