@@ -381,7 +381,7 @@ def test_a_client_that_never_reads_does_not_hold_the_recorder(tmp_path: Path) ->
         done = threading.Event()
 
         async def lazy_client() -> None:
-            async with websockets.connect(live.url, subprotocols=[SUBPROTOCOL], max_size=None) as ws:
+            async with websockets.connect(live.url, subprotocols=[SUBPROTOCOL], max_size=None, close_timeout=1) as ws:
                 await ws.recv()  # serverInfo
                 while True:
                     msg = json.loads(await asyncio.wait_for(ws.recv(), 20))
@@ -401,14 +401,18 @@ def test_a_client_that_never_reads_does_not_hold_the_recorder(tmp_path: Path) ->
         stamp = recorder.now_ns()
         stream.put("/test/blob", stamp, lambda w: w.write_json("/test/blob", {"k": -1}, stamp))
         assert first.wait(20), "the client never subscribed"
-        blob = "y" * 200_000
-        for i in range(400):  # 80 MB at a client that reads nothing
+        blob = "y" * 4_000
+        for i in range(3000):  # 12 MB at a client that reads nothing: more than the socket and the SDK's backlog hold
             stamp = recorder.now_ns()
             assert stream.put("/test/blob", stamp, lambda w, s=stamp, k=i: w.write_json("/test/blob", {"k": k, "b": blob}, s))
         recorder.close()
+        live_stats = live.stats()
         done.set()
         client.join(timeout=10)
-    assert recorder.stats()["messages"]["/test/blob"] == 401
+    assert recorder.stats()["messages"]["/test/blob"] == 3001
+    # Handed to the SDK past its 1024-message per-client backlog (which sheds the oldest), or counted here.
+    assert live_stats["sent"] > 1024
+    assert live_stats["sent"] + live_stats["dropped"] + live_stats["queued"] >= 3000
     assert sum(recorder.stats()["dropped"].values()) == 0
 
 
