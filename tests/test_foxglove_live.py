@@ -50,8 +50,9 @@ URL = re.compile(r"(ws://[\d.]+:\d+)")
 WANTED = {topics.DEPTH: 60, topics.CALIBRATION: 3, topics.TF: 40, topics.UWB_BASEBAND: 34,
           topics.ROBOT_TELEMETRY: 40, topics.STATS: 3, topics.EVENTS: 1, topics.clock("l515"): 60,
           topics.clock("x4m05"): 4, topics.clock("robot_base"): 20}
-NOMINAL_HZ = {topics.DEPTH: 30.0, topics.UWB_BASEBAND: 17.05, topics.ROBOT_TELEMETRY: 20.0, topics.TF: 20.0,
-              topics.clock("l515"): 30.0}
+NOMINAL_HZ = {topics.UWB_BASEBAND: 17.05, topics.ROBOT_TELEMETRY: 20.0, topics.TF: 20.0}
+"""Streams whose simulator holds its rate on a loaded machine (the simulated L515's rendering does not: depth is
+checked against what was recorded, like every stream)."""
 
 
 # -- the client ------------------------------------------------------------------------------------
@@ -275,7 +276,7 @@ def test_record_serves_every_stream_live_as_recorded(live_recording: tuple[Recei
         assert got[-1].received - got[0].received >= 0.7 * log_span, topic  # live: spread out, not a burst
         if topic in NOMINAL_HZ:
             hz = rate_hz([g.log_time / 1e9 for g in got])
-            assert 0.5 * NOMINAL_HZ[topic] <= hz <= 1.1 * NOMINAL_HZ[topic], (topic, hz)
+            assert 0.8 * NOMINAL_HZ[topic] <= hz <= 1.1 * NOMINAL_HZ[topic], (topic, hz)
     stats = rec.messages[topics.STATS][-1].message
     assert stats["devices"]["live_view"]["url"].startswith("ws://127.0.0.1:")
 
