@@ -272,8 +272,9 @@ def test_record_serves_every_stream_live_as_recorded(live_recording: tuple[Recei
         lo, hi = got[0].log_time, got[-1].log_time
         window = [t for t, _ in in_file[topic] if lo <= t <= hi]
         assert len({g.log_time for g in got}) >= 0.95 * len(window), (topic, len(got), len(window))
-        log_span = (hi - lo) / 1e9
-        assert got[-1].received - got[0].received >= 0.7 * log_span, topic  # live: spread out, not a burst
+        live = got[1:]  # the first may be the latest message, sent on subscribing, from before
+        log_span = (live[-1].log_time - live[0].log_time) / 1e9
+        assert live[-1].received - live[0].received >= 0.7 * log_span, topic  # live: spread out, not a burst
         if topic in NOMINAL_HZ:
             hz = rate_hz([g.log_time / 1e9 for g in got])
             assert 0.8 * NOMINAL_HZ[topic] <= hz <= 1.1 * NOMINAL_HZ[topic], (topic, hz)
