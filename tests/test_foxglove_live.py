@@ -418,6 +418,28 @@ def test_a_client_that_never_reads_does_not_hold_the_recorder(tmp_path: Path) ->
     assert sum(recorder.stats()["dropped"].values()) == 0
 
 
+@pytest.mark.timeout(60)
+def test_a_client_connecting_later_gets_each_channels_latest_message(tmp_path: Path) -> None:
+    with LiveServer(LiveAddress("127.0.0.1", 0)) as live:
+        recorder = Recorder(tmp_path / "d.mcap", RecorderConfig(fsync=False), expected_duration_s=1.0)
+        recorder.add_tap(live)
+        recorder.start()
+        recorder.event("trial start: before anyone watched")
+        recorder.event("operator mark: still nobody")
+        stream = recorder.stream("test", 16)
+        stamp = recorder.now_ns()
+        stream.put("/test/blob", stamp, lambda w: w.write_json("/test/blob", {"k": 1}, stamp))
+        try:
+            rec = asyncio.run(collect(live.url, {topics.EVENTS: 1, "/test/blob": 1}, timeout_s=20))
+            recorder.event("trial stop: watched")
+            rec_after = asyncio.run(collect(live.url, {topics.EVENTS: 1}, timeout_s=20))
+        finally:
+            recorder.close()
+    assert [g.message.message for g in rec.messages[topics.EVENTS]] == ["operator mark: still nobody"]
+    assert [(g.log_time, g.message) for g in rec.messages["/test/blob"]] == [(stamp, {"k": 1})]
+    assert [g.message.message for g in rec_after.messages[topics.EVENTS]] == ["trial stop: watched"]
+
+
 # -- one line for a busy port, the profile's [live] ------------------------------------------------
 @pytest.mark.timeout(60)
 def test_a_busy_port_is_one_line_naming_it_and_no_live(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,

@@ -123,8 +123,8 @@ class LiveServer:
         """The SDK channel of each recorder channel seen (identity-keyed), read by :meth:`offer` without a lock."""
         self._latest: dict[str, TapMessage] = {}
         """Per topic: the newest message offered (kept even when nobody watches), for new subscribers."""
-        self._logged: dict[str, tuple[TapMessage, int]] = {}
-        """Per topic: the newest message published and when (monotonic ns)."""
+        self._done: dict[str, tuple[TapMessage, int | None]] = {}
+        """Per topic: the newest message no longer queued, and when it was published (None: it was not)."""
         self._subscribed: deque[tuple[int, str, int]] = deque()
         """(client id, topic, monotonic ns) of subscriptions not yet sent their topic's latest message."""
 
@@ -155,16 +155,20 @@ class LiveServer:
     # -- the writer thread's side ----------------------------------------------------------------
     def offer(self, message: TapMessage) -> None:
         """Queue ``message`` for the viewers, or drop it (counted): never waits."""
-        self._latest[message.channel.topic] = message
+        topic = message.channel.topic
         channel = self._by_tap.get(message.channel)
         if channel is not None and not channel.has_sinks():
-            return  # nobody watches this channel: not even queued
+            self._done[topic] = (message, None)  # nobody watches this channel: not even queued
+            self._latest[topic] = message
+            return
         with self._lock:
             if len(self._queue) >= self.queue_size:
-                topic = message.channel.topic
                 self.dropped[topic] = self.dropped.get(topic, 0) + 1
+                self._done[topic] = (message, None)
+                self._latest[topic] = message
                 return
             self._queue.append(message)
+            self._latest[topic] = message
         self._wake.set()
 
     def stats(self) -> dict[str, Any]:
@@ -192,13 +196,15 @@ class LiveServer:
             self._send_latest()
 
     def _send_latest(self) -> None:
-        """Each new subscriber gets its topic's latest message, unless it was published after it subscribed."""
+        """Each new subscriber gets its topic's latest message, unless it got it or will (still queued)."""
         while self._subscribed:
             client_id, topic, subscribed_ns = self._subscribed.popleft()
             message = self._latest.get(topic)
-            logged = self._logged.get(topic)
-            if message is None or (logged is not None and logged[0] is message and logged[1] >= subscribed_ns):
-                continue
+            done = self._done.get(topic)
+            if message is None or done is None or done[0] is not message:
+                continue  # nothing yet, or the latest is still queued: published to this client too
+            if done[1] is not None and done[1] >= subscribed_ns:
+                continue  # published after it subscribed
             try:
                 self._channel(message.channel).log(message.data, log_time=message.log_time_ns, sink_id=client_id)
             except Exception:  # noqa: BLE001
@@ -207,10 +213,12 @@ class LiveServer:
     def _publish(self, message: TapMessage) -> None:
         try:
             channel = self._channel(message.channel)
+            published = None
             if channel.has_sinks():
+                published = time.monotonic_ns()  # before: a client subscribing meanwhile gets it again, never not
                 channel.log(message.data, log_time=message.log_time_ns)
-                self._logged[message.channel.topic] = (message, time.monotonic_ns())
                 self.sent += 1
+            self._done[message.channel.topic] = (message, published)
         except Exception:  # noqa: BLE001 - a viewer problem must never reach the recording
             self.errors += 1
             if self.errors == 1:
