@@ -144,12 +144,23 @@ class QualityProfile:
 
 
 @dataclass(frozen=True)
+class LiveProfile:
+    """The live analysis during a trial (:mod:`rig.live`): when the console warns."""
+
+    rate_margin_bpm: float = key(3.0, "warn when a person's live LiDAR and UWB rates differ by more than this, bpm",
+                                 Bound(0.1, 30.0, "bpm"))
+    lost_after_s: float = key(2.0, "warn that a person is lost after this long without a registered LiDAR frame, s",
+                              Bound(0.2, 60.0, "s"))
+
+
+@dataclass(frozen=True)
 class ArchiveProfile:
     root: str | None = key(None, "archive root (relative to this file's folder); unset: $RIG_RECORDINGS or ./recordings")
 
 
 SECTIONS: dict[str, type] = {"lidar": LidarProfile, "radar": RadarProfile, "robot_base": RobotBaseProfile,
-                             "geometry": GeometryProfile, "quality": QualityProfile, "archive": ArchiveProfile}
+                             "geometry": GeometryProfile, "quality": QualityProfile, "live": LiveProfile,
+                             "archive": ArchiveProfile}
 
 
 @dataclass(frozen=True)
@@ -164,6 +175,7 @@ class RigProfile:
     robot_base: RobotBaseProfile = field(default_factory=RobotBaseProfile)
     geometry: GeometryProfile = field(default_factory=GeometryProfile)
     quality: QualityProfile = field(default_factory=QualityProfile)
+    live: LiveProfile = field(default_factory=LiveProfile)
     archive: ArchiveProfile = field(default_factory=ArchiveProfile)
 
     @property
@@ -394,7 +406,7 @@ def with_found(profile: RigProfile, *, lidar_serial: str | None = None, radar_po
     return dataclasses.replace(profile, lidar=lidar, radar=radar, robot_base=base)
 
 
-__all__ = ["RigProfile", "LidarProfile", "RadarProfile", "RobotBaseProfile", "GeometryProfile", "QualityProfile",
+__all__ = ["RigProfile", "LidarProfile", "RadarProfile", "RobotBaseProfile", "GeometryProfile", "QualityProfile", "LiveProfile",
            "ArchiveProfile",
            "SAFETY", "find_profile", "load_profile", "parse_profile", "builtin_profile", "render_profile",
            "with_found", "profile_search_path", "describe_search", "ENV_PROFILE"]

@@ -11,8 +11,11 @@ from __future__ import annotations
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
 from rig.format.proto.lidar_rig.uwb_pb2 import UwbBasebandFrame
 
-__all__ = ["CameraCalibration", "FrameTransform", "Log", "RawImage", "UwbBasebandFrame"]
+__all__ = ["CameraCalibration", "FrameTransform", "Log", "PackedElementField", "PointCloud", "RawImage",
+           "UwbBasebandFrame"]

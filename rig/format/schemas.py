@@ -64,3 +64,39 @@ STRAYSCANNER_IMU: dict[str, Any] = {
         **{k: {"type": "number", "description": "rad/s"} for k in ("alpha_x", "alpha_y", "alpha_z")},
     },
 }
+
+# -- live analysis (rig.live): written while recording, on channels marked ``live=true`` ----------------
+_LIVE = "written during the trial by the live analysis (rig.live); the offline analysis is the one scored"
+LIVE_TRANSLATION: dict[str, Any] = {
+    "title": "lidar_rig.LiveTranslation", "type": "object", "description": _LIVE,
+    "properties": {"icp_m": {"type": "array", "items": {"type": "number"}, "description": "ICP translation onto the first frame, m"},
+                   "micp_m": {"type": "array", "items": {"type": "number"}, "description": "MICP translation, m"},
+                   "icp_z_mm": {"type": "number"}, "micp_z_mm": {"type": "number"},
+                   "icp_minus_micp_z_mm": {"type": "number", "description": "eq. 4's signed y(t) before band-pass"}},
+}
+LIVE_RESPIRATION: dict[str, Any] = {
+    "title": "lidar_rig.LiveRespiration", "type": "object", "description": _LIVE,
+    "properties": {"signal_mm": {"type": "number", "description": "y(t) band-passed over the sliding window, mm"},
+                   "window_s": {"type": "number"},
+                   "latency_ms": {"type": "number", "description": "capture (log_time) to this sample, ms"}},
+    "required": ["signal_mm"],
+}
+LIVE_RATE: dict[str, Any] = {
+    "title": "lidar_rig.LiveRate", "type": "object", "description": _LIVE,
+    "properties": {"rate_bpm": {"type": ["number", "null"]}, "window_s": {"type": "number"},
+                   "range_m": {"type": "number", "description": "UWB only: the reflector's range"}},
+    "required": ["rate_bpm"],
+}
+LIVE_ROI: dict[str, Any] = {
+    "title": "lidar_rig.LiveRoi", "type": "object", "description": _LIVE,
+    "properties": {"bbox_px": {"type": "array", "items": {"type": "integer"},
+                               "description": "the RoI's box in this frame, [u0, v0, u1, v1] px"},
+                   "roi_points": {"type": "integer", "description": "RoI points of the person's reference"},
+                   "roi_points_now": {"type": "integer", "description": "points of this frame's cloud inside the RoI"}},
+}
+LIVE_UWB_RESPIRATION: dict[str, Any] = {
+    "title": "lidar_rig.LiveUwbRespiration", "type": "object", "description": _LIVE,
+    "properties": {"displacement_mm": {"type": "number", "description": "band-passed, toward the radar, mm"},
+                   "range_m": {"type": "number"}},
+    "required": ["displacement_mm"],
+}

@@ -36,6 +36,12 @@ EVENTS = "/rig/events"
 _CLOCK_PREFIX = "/clock/"
 _PIPELINE_PREFIX = "/pipeline/target"
 _UWB_OUTPUT_PREFIX = "/pipeline/uwb"
+_LIVE_TARGET_PREFIX = "/live/target"
+_LIVE_UWB_PREFIX = "/live/uwb"
+LIVE_TARGET_STREAMS: tuple[str, ...] = ("translation", "respiration", "rate", "roi", "points")
+"""What the live analysis writes per LiDAR target (``/live/target<N>/<stream>``)."""
+LIVE_UWB_STREAMS: tuple[str, ...] = ("respiration", "rate")
+"""What the live analysis writes per radar reflector (``/live/uwb<N>/<stream>``)."""
 
 
 def clock(device: str) -> str:
@@ -56,6 +62,28 @@ def pipeline_output(target: int, stream: str) -> str:
 def uwb_output(reflector: int, stream: str) -> str:
     """``/pipeline/uwb<N>/<stream>`` (``respiration``, ``rate``): the radar reference as scored, in pipeline outputs."""
     return f"{_UWB_OUTPUT_PREFIX}{reflector}/{stream}"
+
+
+def live_target(target: int, stream: str) -> str:
+    """``/live/target<N>/<stream>`` (one of :data:`LIVE_TARGET_STREAMS`): the live analysis during the trial.
+
+    Written beside the raw streams while recording, marked live (channel metadata ``live=true``); the
+    offline analysis after the trial (``/pipeline/…``) stays the one that is scored."""
+    if stream not in LIVE_TARGET_STREAMS:
+        raise ValueError(f"live target stream {stream!r}: not one of {', '.join(LIVE_TARGET_STREAMS)}")
+    return f"{_LIVE_TARGET_PREFIX}{target}/{stream}"
+
+
+def live_uwb(reflector: int, stream: str) -> str:
+    """``/live/uwb<N>/<stream>`` (one of :data:`LIVE_UWB_STREAMS`): the radar's live waveform and rate."""
+    if stream not in LIVE_UWB_STREAMS:
+        raise ValueError(f"live UWB stream {stream!r}: not one of {', '.join(LIVE_UWB_STREAMS)}")
+    return f"{_LIVE_UWB_PREFIX}{reflector}/{stream}"
+
+
+def is_live(topic: str) -> bool:
+    """A topic of the live analysis (not a device stream, not scored)."""
+    return topic.startswith(("/live/target", "/live/uwb"))
 
 
 DEVICE_STAMPED: dict[str, str] = {

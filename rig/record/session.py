@@ -54,6 +54,8 @@ class SessionConfig:
     travel_limits_m: tuple[float, float] | None = None
     """The trial's travel envelope; narrows the profile's limits, never widens them."""
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    live: bool = True
+    """Run the live analysis (:mod:`rig.live`) on the frames the readers receive, into ``/live/…`` topics."""
 
 
 class RecordingSession:
@@ -73,6 +75,8 @@ class RecordingSession:
         self.l515: L515Source | None = None
         self.x4m05: X4M05Source | None = None
         self.robot: RobotBaseSource | None = None
+        self.live: Any = None
+        """The :class:`rig.live.session.LiveAnalysis` while recording with ``live`` on."""
         self._device_set_exit = contextlib.AsyncExitStack()
         self._closers: list[tuple[str, Callable[[], None]]] = []
         self._devices: dict[str, dict[str, Any]] = {}
@@ -99,6 +103,7 @@ class RecordingSession:
         self._open_x4m05()
         self._open_robot_base()
         self._write_metadata()
+        self._start_live()
         self._start_streaming()
         self.recorder.event(f"trial start: {self.config.conditions.name} ({self.device_set.source})", name="rig")
 
@@ -158,6 +163,19 @@ class RecordingSession:
         self.recorder.add_metadata("rig", self.profile.public_json())
         for name, record in self.device_set.metadata().items():
             self.recorder.add_metadata(name, record)
+
+    def _start_live(self) -> None:
+        """Tap the readers before they start: the live analysis sees the frames they write, nothing more."""
+        if not self.config.live:
+            return
+        from rig.live.session import LiveAnalysis
+
+        names = [p.pseudonym for p in self.config.conditions.people]
+        self.live = LiveAnalysis.for_profile(self.recorder, self.profile, names)
+        self.live.attach(self.l515, self.x4m05)
+        self.live.start()
+        self._closers.append(("live analysis", self.live.stop))
+        self.recorder.add_stats_source("live", self.live.counts)
 
     def _start_streaming(self) -> None:
         """Streams start last, right before their readers, so nothing waits in a driver queue."""

@@ -38,6 +38,36 @@ MAX_HELD_TELEMETRY = 100
 """Telemetry held back while the base's clock has no fit yet (5 s at 20 Hz; beyond, stamped by arrival)."""
 
 
+@dataclass(frozen=True)
+class TappedDepth:
+    """One depth frame as the L515 reader wrote it, handed to a tap (the live analysis): no copy, no decoding."""
+
+    stamp_ns: int
+    """Its log_time: the capture time on the recording's host timeline."""
+    frame_number: int
+    depth_raw: np.ndarray
+    """uint16 (H, W), as recorded; read-only by convention (the recorder holds the same array)."""
+    depth_unit_m: float
+    intrinsics: np.ndarray
+    """3×3 pinhole matrix K."""
+
+
+@dataclass(frozen=True)
+class TappedUwb:
+    """One radar baseband frame as the X4M05 reader wrote it, handed to a tap."""
+
+    stamp_ns: int
+    baseband: np.ndarray
+    """complex (bins,)."""
+    range_offset_m: float
+    bin_length_m: float
+    carrier_hz: float
+
+
+Tap = Callable[[Any], None]
+"""Called on the reader's thread with each frame it writes; must return at once (a mailbox, a ring buffer)."""
+
+
 @dataclass
 class SourceStats:
     messages: int = 0
@@ -111,6 +141,17 @@ class _ThreadedSource:
     def __init__(self) -> None:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self.tap: Tap | None = None
+        """Handed every frame this reader writes (the live analysis); set before :meth:`start`."""
+        self.tap_errors = 0
+
+    def _to_tap(self, item: Any) -> None:
+        """A failing tap is counted and logged, never allowed to stop the reader."""
+        try:
+            self.tap(item)  # type: ignore[misc]
+        except Exception:  # noqa: BLE001 - the recording goes on whatever the live analysis does
+            self.tap_errors += 1
+            log.exception("%s: live tap failed", self.name)
 
     def _spawn(self, target: Callable[[], None], name: str) -> None:
         thread = threading.Thread(target=self._guard(target), name=name, daemon=True)
@@ -217,6 +258,9 @@ class L515Source(_ThreadedSource):
         depth, unit, serial = frame.depth, frame.depth_unit_m, self.driver.config.serial or ""
         self.stream.put(topics.DEPTH, stamp,
                         lambda w: w.write_depth(depth, unit, stamp, device_ns, sensor=f"l515 #{serial}"))
+        if self.tap is not None:
+            self._to_tap(TappedDepth(stamp, int(getattr(frame, "frame_number", 0)), depth, unit,
+                                     np.asarray(frame.intrinsics.matrix, float)))
         if frame.color is not None:
             color = frame.color
             h, w_ = color.shape[:2]
@@ -319,6 +363,9 @@ class X4M05Source(_ThreadedSource):
         _timestamp(msg, stamp)
         self.stream.put(topics.UWB_BASEBAND, stamp,
                         lambda w: w.write_proto(topics.UWB_BASEBAND, msg, stamp, device_us * 1000))
+        if self.tap is not None:
+            self._to_tap(TappedUwb(stamp, np.asarray(frame.baseband), float(frame.range_m[0]),
+                                   float(frame.bin_length_m), float(frame.carrier_hz)))
 
     def stats(self) -> dict[str, Any]:
         s = self.driver.stats
