@@ -260,6 +260,7 @@ def _add_record(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--color", action="store_true", help="also record the L515 colour camera on /lidar/color")
     p.add_argument("--participant", default="S01", help="participant pseudonym for the trial metadata")
     p.add_argument("--seed", type=int, default=1, help="scene seed (simulation only)")
+    p.add_argument("--no-live", action="store_true", help="no live analysis (/live/... topics, live rates on the console)")
 
     def run(args: argparse.Namespace) -> int:
         from rig.record.free_running import cli_record
@@ -352,6 +353,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the plan and every limit it checks; move nothing")
     p.add_argument("--yes", action="store_true", help="answer operator prompts automatically")
     p.add_argument("--resume", metavar="SESSION", help="continue an interrupted session; finished trials are skipped")
+    p.add_argument("--no-live", action="store_true", help="no live analysis (/live/... topics, live rates on the console)")
 
     def run(args: argparse.Namespace) -> int:
         from rig.run_cli import cli_run

@@ -12,8 +12,10 @@ from typing import TYPE_CHECKING, Any
 
 from protocols.api import Plan, TrialConditions
 from rig.errors import RigError
+from rig.format import topics
 
 if TYPE_CHECKING:
+    from rig.live.status import LiveStatus
     from rig.run import LiveTrial, SessionResult, TrialResult
 
 STATUS_COLOURS = {"complete": "green", "degraded": "red", "aborted": "red", "skipped": "dim"}
@@ -118,9 +120,11 @@ class OperatorConsole:
         if s["sync_scale_ms"] is not None:
             sync += f" ±{s['sync_scale_ms']:.1f} ms"
         battery = "–" if s["battery_pct"] is None else f"{s['battery_pct']} %"
-        self._set_line(f"{trial.conditions.name}: {s['elapsed_s']:5.1f}/{trial.planned_s:.0f} s  "
-                       f"frames {s['frames']}  drops {s['dropped']}  UWB {s['uwb_hz']:.1f} Hz  sync {sync}  "
-                       f"battery {battery}")
+        live = getattr(trial.recording, "live", None)
+        lines = live_lines(live.status()) if live is not None else []
+        self._set_line("\n".join([f"{trial.conditions.name}: {s['elapsed_s']:5.1f}/{trial.planned_s:.0f} s  "
+                                   f"frames {s['frames']}  drops {s['dropped']}  UWB {s['uwb_hz']:.1f} Hz  "
+                                   f"sync {sync}  battery {battery}", *lines]))
         if self._progress is not None:
             self._progress.update(self._task, completed=min(self.done_s + s["elapsed_s"], self.total_s))
 
@@ -160,6 +164,48 @@ class OperatorConsole:
         self.console.print(table)
 
 
+def live_lines(status: LiveStatus) -> list[str]:
+    """The live analysis on the console: ``live: P07 LiDAR 14.8 bpm · UWB 15.1 bpm``, then one line per warning."""
+    def bpm(value: float | None) -> str:
+        return "–" if value is None else f"{value:.1f}"
+
+    people = "   ".join(f"{escape(p.name)} LiDAR {bpm(p.lidar_bpm)} bpm · UWB {bpm(p.uwb_bpm)} bpm"
+                        for p in status.people)
+    skipped = f"  [dim]({status.frames} frames analysed, {status.skipped} skipped)[/]" if status.frames else ""
+    return [f"live: {people}{skipped}"] + [f"[yellow]live warning:[/] {escape(w)}" for w in status.warnings]
+
+
+class RecordConsole:
+    """``rig record``'s live status line (elapsed, frames, drops, the live rates and warnings), on stderr."""
+
+    def __init__(self, console: Any) -> None:
+        self.console = console
+        self._live: Any = None
+        self._line = ""
+
+    def start(self) -> None:
+        from rich.live import Live
+
+        self._live = Live(_LineRenderable(self), console=self.console, refresh_per_second=4,
+                          transient=not self.console.is_terminal)
+        self._live.start()
+
+    def update(self, session: Any) -> None:
+        stats = session.recorder.stats()
+        frames = stats["messages"].get(topics.DEPTH, 0)
+        dropped = sum(stats["dropped"].values())
+        lines = live_lines(session.live.status()) if session.live is not None else []
+        self._line = "\n".join([f"recording {stats['elapsed_s']:6.1f} s  depth frames {frames}  drops {dropped}",
+                                 *lines])
+        if self._live is not None:
+            self._live.refresh()
+
+    def stop(self) -> None:
+        if self._live is not None:
+            self._live.stop()
+            self._live = None
+
+
 def _num(value: Any, digits: int = 2) -> str:
     """Rates in bpm with 2 decimals, frame rates with 1: the same in the trial lines and the summary."""
     return "–" if value is None else f"{value:.{digits}f}"
@@ -168,11 +214,11 @@ def _num(value: Any, digits: int = 2) -> str:
 class _LineRenderable:
     """The live status line (re-read on every refresh)."""
 
-    def __init__(self, console: OperatorConsole) -> None:
+    def __init__(self, console: Any) -> None:
         self.owner = console
 
     def __rich__(self) -> str:
         return self.owner._line
 
 
-__all__ = ["OperatorConsole"]
+__all__ = ["OperatorConsole", "RecordConsole", "live_lines"]

@@ -12,9 +12,9 @@ The flow (:func:`run_protocol`):
 5. each trial: the operator is prompted to set it up, a :class:`rig.record.session.RecordingSession`
    over the device set records into ``<session dir>/<trial>.mcap``, the base runs its motion profile
    as a task, the console's status line shows elapsed time, frames, drops, UWB rate, clock sync and
-   battery; then the trial is added to the catalog, gated on its data quality (:mod:`rig.quality`:
-   delivered rates, drops by cause, gaps, clock sync), scored against the UWB reference
-   (:mod:`rig.score`), gated again on its tracking and RoI, and the scores stored. A trial outside
+   battery, and the live analysis's LiDAR and UWB rates per person with its warnings (:mod:`rig.live`);
+   then the trial is added to the catalog, gated on its data quality (:mod:`rig.quality`: delivered
+   rates, drops by cause, gaps, clock sync), scored against the UWB reference (:mod:`rig.score`), gated again on its tracking and RoI, and the scores stored. A trial outside
    the rig profile's ``[quality]`` limits is catalogued ``degraded`` with the reasons.
 
 Ctrl-C, SIGTERM, a lost device or any error: the base is stopped first, then the trial is marked
@@ -207,8 +207,11 @@ class LiveRig:
     """:class:`protocols.api.RigAPI` that records: one archive session, one recording per trial."""
 
     def __init__(self, archive: Archive, session_id: str, protocol: str, participants: Sequence[str], plan: Plan,
-                 seed: int, console: OperatorConsole, hooks: RunHooks, device_set: DeviceSet, limits: Limits) -> None:
+                 seed: int, console: OperatorConsole, hooks: RunHooks, device_set: DeviceSet, limits: Limits,
+                 live: bool = True) -> None:
         self.archive = archive
+        self.live = live
+        """Live analysis beside each trial's recorder (:mod:`rig.live`): rates and warnings on the status line."""
         self.device_set = device_set
         self.plan_limits = limits
         self.session = archive.session(session_id)
@@ -287,7 +290,7 @@ class LiveRig:
         envelope = self.plan_limits.envelope_m(planned.motions[0]) if planned.motions else (-0.02, 0.02)
         recording = RecordingSession(self.device_set, SessionConfig(
             output=path, conditions=made, trial_metadata={"protocol": self.protocol, "session": self.session.id},
-            planned_s=planned.duration_s, seed=self.seed + index, travel_limits_m=envelope))
+            planned_s=planned.duration_s, seed=self.seed + index, travel_limits_m=envelope, live=self.live))
         trial = LiveTrial(self, made, recording, planned.duration_s)
         self._current = trial
         error: BaseException | None = None
@@ -478,12 +481,12 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
                  overrides: dict[str, Any] | None = None, root: Path | str | None = None, assume_yes: bool = True,
                  dry_run: bool = False, resume: str | None = None, hooks: RunHooks | None = None,
                  quiet: bool = False, rig: str | Path | None = None,
-                 device_set: DeviceSet | None = None) -> SessionResult:
+                 device_set: DeviceSet | None = None, live: bool = True) -> SessionResult:
     """Plan, check, record, score and catalog one protocol session (see the module docstring).
 
     The devices are ``device_set``, else the simulated set (``sim``) or the lab's from the rig
     profile (``rig``: ``--rig``). ``overrides`` are ``--set`` values (text, or typed values from
-    Python). A KeyboardInterrupt (Ctrl-C, SIGTERM) ends the session after the current trial is
+    Python). ``live``: the live analysis beside each trial's recorder. A KeyboardInterrupt (Ctrl-C, SIGTERM) ends the session after the current trial is
     shut down and is re-raised.
     """
     spec = get_protocol(name)
@@ -519,7 +522,7 @@ def run_protocol(name: str, participant: str | Sequence[str], sim: bool = True,
             notes=f"{device_set.source} rig, profile {profile.name} ({profile.source})").id
         result.session_id = session_id
         rig_api = LiveRig(archive, session_id, name, participants, plan, params.seed, console, hooks or RunHooks(),
-                          device_set, limits)
+                          device_set, limits, live=live)
         console.note(f"session {session_id} in {archive.root}")
         try:
             with archive.lock_session(session_id), sigterm_as_abort():

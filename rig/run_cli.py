@@ -29,7 +29,8 @@ def cli_run(args: argparse.Namespace) -> int:
     """``rig run``: exit 0 when every trial completed (or was already), 1 when one was aborted, failed to score
     or is degraded."""
     result = run_protocol(args.protocol, args.participant, sim=args.sim, overrides=parse_overrides(args.overrides),
-                          root=args.root, assume_yes=args.yes, dry_run=args.dry_run, resume=args.resume, rig=args.rig)
+                          root=args.root, assume_yes=args.yes, dry_run=args.dry_run, resume=args.resume, rig=args.rig,
+                          live=not getattr(args, "no_live", False))
     if args.json:
         strict_json.emit(session_json(result))
     bad = [t for t in result.trials if t.status in ("aborted", "degraded") or (t.status == "complete" and t.error)]

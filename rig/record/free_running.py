@@ -47,6 +47,8 @@ class FreeRunning:
     span_m: float = 0.3
     color: bool = False
     seed: int = 1
+    live: bool = True
+    """Live analysis beside the recorder (:mod:`rig.live`); off with ``--no-live``."""
 
     def conditions(self) -> TrialConditions:
         return TrialConditions(name="free-running", people=(Person(self.participant, self.distance_m),),
@@ -75,8 +77,10 @@ def check_free_running(run: FreeRunning, limits: Limits) -> tuple[float, float]:
 
 
 def record_free_running(device_set: DeviceSet, run: FreeRunning,
-                        on_started: Callable[[RecordingSession], None] | None = None) -> tuple[RecordSummary, str | None]:
-    """Record until the duration, a failure, Ctrl-C or SIGTERM; returns the summary and the interruption (or None)."""
+                        on_started: Callable[[RecordingSession], None] | None = None,
+                        on_tick: Callable[[RecordingSession], None] | None = None) -> tuple[RecordSummary, str | None]:
+    """Record until the duration, a failure, Ctrl-C or SIGTERM; returns the summary and the interruption (or None).
+    ``on_tick`` is called about every 0.25 s while recording (the console's status line)."""
     limits = Limits.of_profile(device_set.profile, device_set.profile.robot_base.min_clearance_m)
     envelope = check_free_running(run, limits)
     if run.output.exists():
@@ -84,7 +88,7 @@ def record_free_running(device_set: DeviceSet, run: FreeRunning,
     device_set.check_present()
     session = RecordingSession(device_set, SessionConfig(
         output=run.output, conditions=run.conditions(), trial_metadata={"protocol": "free-running"},
-        planned_s=run.duration_s, seed=run.seed, travel_limits_m=envelope))
+        planned_s=run.duration_s, seed=run.seed, travel_limits_m=envelope, live=run.live))
     mover: ProfileTask | None = None
 
     def on_signal(name: str) -> None:
@@ -101,7 +105,7 @@ def record_free_running(device_set: DeviceSet, run: FreeRunning,
                 mover = ProfileTask(session.robot, motion).start()
             if on_started is not None:
                 on_started(session)
-            _wait(session, run.duration_s, mover)
+            _wait(session, run.duration_s, mover, on_tick)
         finally:
             if mover is not None:
                 mover.stop_event.set()
@@ -119,10 +123,13 @@ def record_free_running(device_set: DeviceSet, run: FreeRunning,
     return summary, interrupted
 
 
-def _wait(session: RecordingSession, duration_s: float | None, mover: ProfileTask | None) -> None:
+def _wait(session: RecordingSession, duration_s: float | None, mover: ProfileTask | None,
+          on_tick: Callable[[RecordingSession], None] | None = None) -> None:
     """Until the duration elapses or the session fails (a lost device, the disk, the base's motion)."""
     deadline = None if duration_s is None else time.monotonic() + duration_s
     while (failure := session.failure()) is None:
+        if on_tick is not None:
+            on_tick(session)
         if mover is not None and mover.error:
             session.request_stop(f"motion failed: {mover.error}")
             return
@@ -141,6 +148,7 @@ def cli_record(args: argparse.Namespace) -> int:
 
     from rig import strict_json
     from rig.archive import default_root
+    from rig.console import RecordConsole
     from rig.run import choose_device_set
 
     device_set = choose_device_set(args.sim, args.rig)
@@ -149,8 +157,9 @@ def cli_record(args: argparse.Namespace) -> int:
     output = Path(args.output or folder / time.strftime(f"{prefix}-%Y%m%d-%H%M%S.mcap"))
     run = FreeRunning(output=output, participant=args.participant, distance_m=args.distance,
                       duration_s=args.duration, speed_m_s=args.speed, span_m=args.span, color=args.color,
-                      seed=args.seed)
+                      seed=args.seed, live=not getattr(args, "no_live", False))
     console = Console(stderr=True)
+    status_line = RecordConsole(console)
     until = f"for {args.duration:g} s" if args.duration else "until Ctrl-C"
     started: list[RecordingSession] = []
 
@@ -158,8 +167,12 @@ def cli_record(args: argparse.Namespace) -> int:
         started.append(session)
         console.print(f"recording to {output} {until}: all devices streaming ({device_set.source}, profile "
                       f"{device_set.profile.name})", soft_wrap=True)
+        status_line.start()
 
-    summary, interrupted = record_free_running(device_set, run, on_started=on_started)
+    try:
+        summary, interrupted = record_free_running(device_set, run, on_started=on_started, on_tick=status_line.update)
+    finally:
+        status_line.stop()
     if not summary.path.exists():
         print(f"rig: {interrupted} before recording started; nothing was written", file=sys.stderr)
         return 130
