@@ -164,6 +164,10 @@ class LiveLidar:
         clouds = _part_clouds(parts, frame, self.config.max_points)
         for track in updated:
             self._publish(track, frame, t_now, clouds)
+        for track in analyzer.tracks.values():  # not registered in this frame: what of its RoI is in view?
+            live = self.targets.get(track.track_id)
+            if live is not None and track not in updated:
+                live.roi_points_now = int(self._person_points(track, clouds)[1].sum())
 
     def _target(self, track: Any) -> TargetLive:
         live = self.targets.get(track.track_id)

@@ -40,7 +40,9 @@ def live_status(lidar: Any, uwb: Any, names: Sequence[str], margin_bpm: float, l
     from rig.score.metrics import associate_targets
 
     last_ns, targets = lidar.snapshot()
-    targets = sorted(targets, key=lambda t: t.position_m[0])  # left to right in the image
+    # The first people registered are the trial's (a later target is a newcomer or a segmentation ghost),
+    # named left to right in the image.
+    targets = sorted(sorted(targets, key=lambda t: t.index)[:len(names)], key=lambda t: t.position_m[0])
     reflectors = uwb.snapshot() if uwb is not None else []
     located = [r for r in reflectors if np.isfinite(r.range_m)]
     pairs = dict(associate_targets([np.asarray(t.position_m) for t in targets], [r.range_m for r in located],
