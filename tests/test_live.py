@@ -316,9 +316,10 @@ def test_rig_record_sim_writes_live_topics_beside_the_raw_streams(tmp_path: Path
         capture = [(v["true_time_ns"], v["scene_time_s"]) for _s, _c, _m, v in
                    reader.iter_decoded_messages(topics=[topics.SIM_CAPTURE]) if v["topic"] == topics.DEPTH]
     for topic, messages in decoded.items():
-        lo, hi = (radar_first, radar_last) if topic.startswith("/live/uwb") else (first, last)
+        radar = topic in {topics.live_uwb(0, s) for s in topics.LIVE_UWB_STREAMS}
+        lo, hi = (radar_first, radar_last) if radar else (first, last)
         assert all(lo <= t <= hi for t, _ in messages), topic
-        if topic.startswith("/live/target"):
+        if not radar:
             assert {t for t, _ in messages} <= depth_times, topic  # on the analysed frame's log_time
     true_ns, scene_s = (np.array(v, float) for v in zip(*sorted(capture)))
     stamp, rate = decoded[topics.live_target(0, "rate")][-1]

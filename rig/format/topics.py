@@ -83,7 +83,7 @@ def live_uwb(reflector: int, stream: str) -> str:
 
 def is_live(topic: str) -> bool:
     """A topic of the live analysis (not a device stream, not scored)."""
-    return topic.startswith(("/live/target", "/live/uwb"))
+    return topic.startswith((_LIVE_TARGET_PREFIX, _LIVE_UWB_PREFIX))
 
 
 DEVICE_STAMPED: dict[str, str] = {
