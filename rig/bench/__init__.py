@@ -28,6 +28,8 @@ _TABLE: dict[str, tuple[str, str, str, str]] = {
                  "pipeline.segmentation_eval", "add_arguments", "bench_segtable"),
     "record": ("recorder throughput: every stream of a trial into one MCAP, drops per topic", "rig.record.bench",
                "add_arguments", "bench_record"),
+    "live": ("live analysis beside the recorder: recorder drops, live frames/s, capture-to-live latency, live vs "
+             "offline rate, CPU per core", "rig.live.bench", "add_arguments", "bench_live"),
 }
 
 
