@@ -217,7 +217,7 @@ def test_live_uwb_waveform_and_rate_follow_the_breathing() -> None:
     stamps = [s for s, _ in samples]
     assert stamps == sorted(set(stamps))  # each sample once, in time order
     assert 0 <= stamps[0] and stamps[-1] <= times[-1] * 1e9 + 1
-    assert len(stamps) >= 0.95 * len(times)  # every frame time once, on the resampled grid
+    assert len(stamps) >= 0.95 * (len(times) - LiveConfig().min_waveform_s * rate_hz)  # each frame time once from then on
     assert abs(samples[-1][1]["range_m"] - float(np.mean([t.range_m for t in targets]))) < 0.15
     rates = sink.on(topics.live_uwb(0, "rate"))
     assert rates and rates[0][0] >= LiveConfig().min_rate_s * 1e9 * 0.9

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import bisect
 import logging
-import os
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ from pipeline import respiration
 from rig.format import FRAME_LIDAR, schemas, topics
 from rig.live.config import LiveConfig
 from rig.live.mailbox import Mailbox
+from rig.live.priority import lower_this_thread
 from rig.live.sink import LiveSink
 
 log = logging.getLogger(__name__)
@@ -60,16 +60,6 @@ class TargetLive:
     """(log_time, bpm) of every live rate (the benchmark compares them with the offline rate)."""
     _last_points_ns: int = -(1 << 62)
     _last_rate_t_s: float = -1e9
-
-
-def _nice_this_thread(nice: int) -> None:
-    """Lower this thread's priority (Linux: a thread is a task); threads it starts inherit it."""
-    if nice <= 0 or not hasattr(os, "setpriority"):
-        return
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
-    except OSError as exc:  # not permitted here: the mailbox still keeps the recorder safe
-        log.debug("live analysis: cannot renice its thread: %s", exc)
 
 
 class LiveLidar:
@@ -118,7 +108,7 @@ class LiveLidar:
             self._thread.join(timeout_s)
 
     def _run(self) -> None:
-        _nice_this_thread(self.config.nice)
+        lower_this_thread(self.config.nice)
         try:
             self._prepare()  # onnxruntime's threads start here, so they inherit the niceness
         except Exception as exc:  # noqa: BLE001 - no model: the recording goes on without live LiDAR

@@ -25,8 +25,8 @@ import numpy as np
 from pipeline import respiration, uwb
 from rig.errors import RigError
 from rig.format import schemas, topics
-from rig.live.analysis import _nice_this_thread
 from rig.live.config import LiveConfig
+from rig.live.priority import lower_this_thread
 from rig.live.sink import LiveSink
 
 log = logging.getLogger(__name__)
@@ -82,7 +82,7 @@ class LiveUwb:
             self._thread.join(timeout_s)
 
     def _run(self) -> None:
-        _nice_this_thread(self.config.nice)
+        lower_this_thread(self.config.nice)
         while not self._stop.wait(self.config.uwb_period_s):
             try:
                 self.update()
@@ -127,7 +127,11 @@ class LiveUwb:
         stamps = self._origin_ns + np.round(grid * 1e9).astype(np.int64)
         n = reflector.index
         reflector.range_m = range_m
-        for stamp, value in zip(stamps[stamps > reflector.last_sample_ns], filtered[stamps > reflector.last_sample_ns]):
+        # New samples only; the first pass starts one period back, not at the window's start (a back-filled
+        # second would reach the writer "late", and the operator never saw it live).
+        since = reflector.last_sample_ns or int(stamps[-1] - self.config.uwb_period_s * 1e9)
+        fresh = stamps > since
+        for stamp, value in zip(stamps[fresh], filtered[fresh]):
             self.sink.json(topics.live_uwb(n, "respiration"), int(stamp),
                            {"displacement_mm": round(float(value) * 1e3, 4), "range_m": round(range_m, 4)},
                            schemas.LIVE_UWB_RESPIRATION)
