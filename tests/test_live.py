@@ -200,28 +200,33 @@ def test_live_uwb_waveform_and_rate_follow_the_breathing() -> None:
     radar = person.chest_point(0.0) + person.forward * 1.5
     synthesis = RadarSynthesisConfig(seed=2)
     rate_hz = x4.actual_frame_rate(17)
-    times = np.arange(int(30 * rate_hz)) / rate_hz
+    times = np.arange(int(40 * rate_hz)) / rate_hz  # longer than the window: the window slides
     start, _, bins = x4.quantise_frame_area(0.4, 5.0)
     range_m = start + x4.BIN_LENGTH_M * np.arange(bins)
     targets = [person_targets([person], t, radar, synthesis)[0] for t in times]
     baseband = synthesize_frames(range_m, np.array([[t.range_m] for t in targets]),
                                  np.array([[t.amplitude] for t in targets]), synthesis, np.random.default_rng(2))
     sink = ListSink()
-    live = LiveUwb(sink, LiveConfig(), people=1)
+    config = LiveConfig(window_s=20.0)
+    live = LiveUwb(sink, config, people=1)
     assert not live.update()  # nothing yet
-    for t, frame in zip(times, baseband):
+    arrival_jitter_s = np.random.default_rng(3).uniform(-0.004, 0.004, len(times))  # as stamped on the host
+    for t, frame in zip(times + arrival_jitter_s, baseband):
         live.offer(TappedUwb(int(round(t * 1e9)), frame, float(range_m[0]), x4.BIN_LENGTH_M, x4.CARRIER_HZ))
         if len(live.buffer) % int(rate_hz) == 0:  # a pass every simulated second
             live.update()
     samples = sink.on(topics.live_uwb(0, "respiration"))
     stamps = [s for s, _ in samples]
     assert stamps == sorted(set(stamps))  # each sample once, in time order
-    assert 0 <= stamps[0] and stamps[-1] <= times[-1] * 1e9 + 1
-    assert len(stamps) >= 0.95 * (len(times) - LiveConfig().min_waveform_s * rate_hz)  # each frame time once from then on
+    assert 0 <= stamps[0] and stamps[-1] <= (times[-1] + 0.005) * 1e9
+    written_span = len(times) - config.min_waveform_s * rate_hz
+    assert 0.95 * written_span <= len(stamps) <= len(times)  # about one sample per frame period from then on
+    assert np.min(np.diff(stamps)) > 0.5e9 / rate_hz
     assert abs(samples[-1][1]["range_m"] - float(np.mean([t.range_m for t in targets]))) < 0.15
     rates = sink.on(topics.live_uwb(0, "rate"))
-    assert rates and rates[0][0] >= LiveConfig().min_rate_s * 1e9 * 0.9
-    truth = person.breathing.mean_rate_bpm(0.0, float(times[-1]))
+    assert rates and rates[0][0] >= config.min_rate_s * 1e9 * 0.9
+    assert all(r["window_s"] <= config.window_s for _, r in rates)
+    truth = person.breathing.mean_rate_bpm(float(times[-1]) - config.window_s, float(times[-1]))
     assert abs(rates[-1][1]["rate_bpm"] - truth) < 1.5, (rates[-1], truth)
 
 

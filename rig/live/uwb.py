@@ -130,7 +130,9 @@ class LiveUwb:
         # New samples only; the first pass starts one period back, not at the window's start (a back-filled
         # second would reach the writer "late", and the operator never saw it live).
         since = reflector.last_sample_ns or int(stamps[-1] - self.config.uwb_period_s * 1e9)
-        fresh = stamps > since
+        # Each pass's grid starts at its window's first frame: half a period past the last sample written
+        # keeps the written samples one per frame period where two passes' grids interleave.
+        fresh = stamps > since + 0.5e9 / rate_hz
         for stamp, value in zip(stamps[fresh], filtered[fresh]):
             self.sink.json(topics.live_uwb(n, "respiration"), int(stamp),
                            {"displacement_mm": round(float(value) * 1e3, 4), "range_m": round(range_m, 4)},
