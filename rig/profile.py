@@ -145,11 +145,16 @@ class QualityProfile:
 
 @dataclass(frozen=True)
 class LiveProfile:
-    """The live view (:mod:`rig.live.server`): a Foxglove WebSocket serving every recorded stream."""
+    """The live view (:mod:`rig.live.server`, a Foxglove WebSocket serving every recorded stream) and the live
+    analysis (:mod:`rig.live`: when the console warns)."""
 
     host: str = key("127.0.0.1", "address the Foxglove WebSocket listens on (127.0.0.1: this laptop only)")
     port: int = key(8765, "its TCP port (8765: Foxglove's default; 0: any free port, printed at start)",
                     Bound(0, 65535, ""))
+    rate_margin_bpm: float = key(3.0, "warn when a person's live LiDAR and UWB rates differ by more than this, bpm",
+                                 Bound(0.1, 30.0, "bpm"))
+    lost_after_s: float = key(2.0, "warn that a person is lost after this long without a registered LiDAR frame, s",
+                              Bound(0.2, 60.0, "s"))
 
 
 @dataclass(frozen=True)

@@ -147,7 +147,7 @@ def _record(path: Path, stalls: Stalls | None) -> tuple[int, str]:
 
     original = free_running.record_free_running
 
-    def with_fault(device_set, run, on_started=None):
+    def with_fault(device_set, run, on_started=None, **kwargs):
         def started(session):
             on_started(session)
             deadline = time.monotonic() + 30.0
@@ -155,7 +155,7 @@ def _record(path: Path, stalls: Stalls | None) -> tuple[int, str]:
                 assert time.monotonic() < deadline, f"only {stalls.done} stalls within 30 s"
                 time.sleep(0.01)
 
-        return original(device_set, run, on_started=started)
+        return original(device_set, run, on_started=started, **kwargs)
 
     out = io.StringIO()
     free_running.record_free_running = with_fault
