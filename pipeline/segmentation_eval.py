@@ -478,9 +478,9 @@ def _rich_table(title: str, rows: list[dict], with_rate: bool):
 
 
 def _print_report(report: dict) -> None:
-    from rich.console import Console
+    from rig import terminal
 
-    console = Console()
+    console = terminal.console()
     console.print(_rich_table("Table I — simulated L515, reference = simulator truth "
                               "(Rel. error: verdict and median %)", report["reference_truth"], with_rate=True))
     if report["reference_color"] is not None:

@@ -175,7 +175,7 @@ def bench_segmentation(args: argparse.Namespace) -> int:
     if args.json:
         strict_json.emit(result)
         return 0
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     table = Table(title=f"person segmentation, {args.threads} thread(s), {args.frames} frames")
@@ -183,5 +183,5 @@ def bench_segmentation(args: argparse.Namespace) -> int:
         table.add_column(column, justify="right")
     for row in rows:
         table.add_row(row["size"], f"{row['median_ms']:.2f}", f"{row['p90_ms']:.2f}")
-    Console().print(table)
+    terminal.console().print(table)
     return 0

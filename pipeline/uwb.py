@@ -312,7 +312,7 @@ def bench_uwb(args: argparse.Namespace) -> int:
 
 
 def _print_table(report: dict) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     table = Table(title=f"UWB respiration rate error ({report['duration_s']:g} s trials, emulator synthesis)")
@@ -325,4 +325,4 @@ def _print_table(report: dict) -> None:
             f"{row['max_abs_error_bpm']:.3f}", f"{row['within_0_5_bpm']:.0%}",
             "–" if count is None else f"{count:.3f}", f"{row['range_error_m']:.3f}",
         )
-    Console().print(table)
+    terminal.console().print(table)

@@ -31,12 +31,10 @@ def _fmt(value: float | None) -> str:
 
 
 def print_summary(path: Path, result: AnalysisResult, truth: list[float] | None) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
-    console = Console()
-    if not console.is_terminal:  # piped: 80 columns would cut the headers; a terminal wraps them itself
-        console = Console(width=160)
+    console = terminal.console()
     table = Table(title=f"{path.name}: {result.frames} frames, {result.duration_s:.1f} s")
     for col in ("target", "bbox (px)", "rate bpm (MICP)", "spectral", "eq.4 |·|", "ICP only", "direct RoI",
                 "frames", "re-seeds"):

@@ -434,12 +434,10 @@ async def probe_device_set(device_set: DeviceSet, settings: ProbeSettings) -> De
 
 # -- output and CLI ----------------------------------------------------------------------------
 def print_table(report: DevicesReport) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
-    console = Console()
-    if not console.is_terminal:  # piped or captured: 80 columns would fold every cell
-        console = Console(width=160)
+    console = terminal.console()
     title = "simulated rig" if report.simulated else "attached devices"
     table = Table(title=f"{title} (probed in {report.elapsed_s:.1f} s)")
     for column in ("device", "kind", "id / serial / port / address", "firmware", "status", "probe result", "latency"):

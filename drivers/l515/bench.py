@@ -169,12 +169,14 @@ class _Consumer(threading.Thread):
 async def _measure_with_rig(width: int, height: int, seconds: float, distance_m: float,
                             render_process: bool) -> L515RigBenchRow:
     from drivers.l515.driver import L515, L515Config
-    from drivers.robot_base.driver import RobotBase, RobotBaseConfig
+    from drivers.robot_base.driver import RobotBase
     from drivers.x4m05.driver import X4M05, X4M05Config
+    from rig.connect import robot_base_config
     from rig.profile import builtin_profile
     from rig.sim_device_set import SimulatedWorld, default_conditions
 
-    async with SimulatedWorld.running(builtin_profile("sim"), default_conditions(distance_m),
+    profile = builtin_profile("sim")
+    async with SimulatedWorld.running(profile, default_conditions(distance_m),
                                       render_process=render_process) as world:
         sim = world.l515
         cam = L515(L515Config(serial=sim.serial, width=width, height=height), context=sim.context)
@@ -182,7 +184,8 @@ async def _measure_with_rig(width: int, height: int, seconds: float, distance_m:
         consumer = _Consumer(cam, radar)
         render_pid = sim.render_pid or os.getpid()
         try:
-            async with RobotBase(RobotBaseConfig(), backend=world.air.bleak_backend()) as base:
+            # The profile's base settings and pairing key, as the rig connects (rig/connect.py).
+            async with RobotBase(robot_base_config(profile), backend=world.air.bleak_backend()) as base:
                 radar.start_streaming()
                 cam.start()
                 consumer.start()
@@ -195,7 +198,8 @@ async def _measure_with_rig(width: int, height: int, seconds: float, distance_m:
                 robot_fault = base.fault_reason
         finally:
             consumer.stop.set()
-            consumer.join()
+            if consumer.is_alive():
+                consumer.join()
             cam.stop()
             radar.close()
     frames = consumer.frames
@@ -222,7 +226,7 @@ def bench_l515_with_rig(args: argparse.Namespace) -> int:
     if args.json:
         strict_json.emit({"bench": "l515", "with_rig": True, "target_rate_hz": 29.0, "rows": [asdict(row)]})
         return 0
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     table = Table(title=f"Simulated L515 beside the whole simulated rig (target ≥ 29 Hz; load {row.load_avg_1m:.1f})")
@@ -233,7 +237,7 @@ def bench_l515_with_rig(args: argparse.Namespace) -> int:
                   str(row.late), str(row.skipped_behind), str(row.dropped),
                   f"{row.render_ms_mean:.0f}/{row.render_ms_p95:.0f}", f"{row.cpu_render_pct:.0f}/{row.cpu_main_pct:.0f}",
                   row.camera_lost or "-", row.robot_fault or "-")
-    Console().print(table)
+    terminal.console().print(table)
     return 0
 
 
@@ -245,7 +249,7 @@ def bench_l515(args: argparse.Namespace) -> int:
     if args.json:
         strict_json.emit({"bench": "l515", "target_rate_hz": 30.0, "rows": [asdict(r) for r in rows]})
         return 0
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     table = Table(title="Simulated L515 through rs.pipeline (target 30 Hz; stamp error ≤ 1 µs)")
@@ -256,7 +260,7 @@ def bench_l515(args: argparse.Namespace) -> int:
         table.add_row(r.mode, str(r.frames), f"{r.rate_hz:.1f}", str(r.dropped), str(r.late),
                       f"{r.render_ms_mean:.0f}/{r.render_ms_p95:.0f}", f"{r.latency_ms_p50:.0f}/{r.latency_ms_p95:.0f}",
                       f"{r.stamp_error_us_max:.2f}")
-    Console().print(table)
+    terminal.console().print(table)
     return 0
 
 

@@ -161,7 +161,7 @@ def bench_accuracy(args: argparse.Namespace) -> int:
 
 
 def _print_table(report: dict) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     table = Table(title="Respiration-rate relative error (%, median over seeds) — simulated L515")
@@ -174,7 +174,7 @@ def _print_table(report: dict) -> None:
         by_cell.setdefault((c["speed_cm_s"], c["distance_m"]), {})[c["method"]] = c["median_rel_err_pct"]
     for (v, d), ms in by_cell.items():
         table.add_row(f"{v:g}", f"{d:g}", *(f"{ms[m]:.2f}" for m in METHODS + ("micp_eq4_abs",)))
-    console = Console()
+    console = terminal.console()
     console.print(table)
     for m, s in report["summary"].items():
         console.print(f"{m}: median {s['median_rel_err_pct']:.2f} %, worst cell ≤ 4 m "

@@ -142,7 +142,7 @@ def bench_micp(args: argparse.Namespace) -> int:
     if args.json:
         strict_json.emit({"benchmark": "micp", "config": asdict(config), "rows": [asdict(r) for r in rows]})
         return 0
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     table = Table(
@@ -160,5 +160,5 @@ def bench_micp(args: argparse.Namespace) -> int:
             f"{r.nn_queries:.0f}", f"{r.device_error_mm:.3f}", f"{r.respiration_corr:.3f}", f"{r.respiration_gain:.3f}",
             f"{r.open3d_ms_per_iteration:.2f}",
         )
-    Console().print(table)
+    terminal.console().print(table)
     return 0

@@ -58,12 +58,10 @@ def print_report(report: ConformanceReport, as_json: bool) -> int:
     if as_json:
         strict_json.emit(report.as_json())
         return report.exit_code()
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
-    console = Console()
-    if not console.is_terminal:
-        console = Console(width=160)
+    console = terminal.console()
     table = Table(title=f"{report.device} conformance at {report.target} ({report.elapsed_s:.1f} s)")
     for column in ("clause", "check", "result", "detail"):
         table.add_column(column, overflow="fold")

@@ -310,7 +310,7 @@ def bench_sync(args: argparse.Namespace) -> int:
 
 
 def _print_table(results: list[tuple[BenchVariant, list[DeviceResult]]]) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     table = Table(title="clock sync error vs true time (|mapped − true|, ms; goal p99 ≤ 1 ms)")
@@ -326,6 +326,6 @@ def _print_table(results: list[tuple[BenchVariant, list[DeviceResult]]]) -> None
                 f"{r.resync_ms[1]:.3f}", f"{r.resync_ms[2]:.3f}",
                 f"{r.unmapped_online}/{r.unmapped_resync}", str(r.segments), f"{r.drift_ppm:+.1f}",
             )
-    console = Console()
+    console = terminal.console()
     console.width = max(console.width, 132)  # 11 columns: do not squeeze them into a pipe's 80
     console.print(table)

@@ -151,7 +151,7 @@ def bench_end_to_end(args: argparse.Namespace) -> int:
 
 
 def _print_table(result: EndToEndResult) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     def cell(value: float | int | None, goal: bool = False) -> str:
@@ -170,7 +170,7 @@ def _print_table(result: EndToEndResult) -> None:
         table.add_row(topic, str(on["n"]), cell(on["p50_ms"]), cell(on["p99_ms"], True), cell(on["max_ms"]),
                       cell(on["median_signed_ms"]), cell(re["p50_ms"]), cell(re["p99_ms"], True), cell(re["max_ms"]),
                       cell(re["median_signed_ms"]), str(on["unmatched"]))
-    console = Console()
+    console = terminal.console()
     console.width = max(console.width, 140)
     console.print(table)
     for device, fit in result.clocks.items():

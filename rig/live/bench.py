@@ -221,8 +221,7 @@ def _median(values: list[float]) -> float | None:
 
 
 def bench_live(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
+    from rig import terminal
     from rig.errors import RigError
 
     if not (args.duration >= 30.0 and np.isfinite(args.duration)):
@@ -231,7 +230,7 @@ def bench_live(args: argparse.Namespace) -> int:
     path = folder / "bench-live.mcap"
     if path.exists():
         raise RigError(f"{path}: exists; give another --dir")
-    console = Console(stderr=True)
+    console = terminal.console(stderr=True)
     console.print(f"rig bench live: rendering a {LOOP_S:g} s loop, then {args.duration:g} s through the recorder …")
     report = run_live_bench(args.duration, path)
     console.print("offline analysis of the same file …")
@@ -263,7 +262,7 @@ def bench_live(args: argparse.Namespace) -> int:
 
 
 def _table(report: dict[str, Any]) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     from rig.format import topics
@@ -286,4 +285,4 @@ def _table(report: dict[str, Any]) -> None:
     cores = report["cpu_per_core"]
     table.add_row("CPU per core", "–" if cores is None else ", ".join(f"{c:.0%}" for c in cores))
     table.add_row("CPU of this process, cores", num(report["cpu_process_cores"], 2))
-    Console().print(table)
+    terminal.console().print(table)

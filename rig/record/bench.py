@@ -168,7 +168,7 @@ def bench_record(args: argparse.Namespace) -> int:
     if args.json:
         strict_json.emit(report, default=str)
         return 0
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     table = Table("topic", "messages", "rate Hz", "dropped", "late",
@@ -177,5 +177,5 @@ def bench_record(args: argparse.Namespace) -> int:
     for topic, n in sorted(summary.messages.items()):
         table.add_row(topic, str(n), f"{n / max(summary.seconds, 1e-9):.2f}", str(report["dropped"][topic]),
                       str(summary.late.get(topic, 0)))
-    Console().print(table)
+    terminal.console().print(table)
     return 0

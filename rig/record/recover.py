@@ -352,7 +352,7 @@ def inspect(path: str | Path, limits: QualityProfile | None = None) -> dict[str,
 
 
 def cli_inspect(args: Any) -> int:
-    from rich.console import Console
+    from rig import terminal
     from rich.markup import escape
     from rich.table import Table
 
@@ -367,9 +367,7 @@ def cli_inspect(args: Any) -> int:
         out["topics"] = [vars(t) for t in report["topics"]]
         strict_json.emit(out, default=str)
         return 1 if report["damaged"] else 0
-    console = Console()
-    if not console.is_terminal:  # piped: never truncate topic names
-        console = Console(width=200)
+    console = terminal.console()
     console.print(f"[bold]{report['path']}[/bold]  {report['bytes'] / 1e6:.1f} MB, {report['chunks']} chunks, "
                   f"{report['messages']} messages, {_fmt_span(report['span'])}")
     table = Table("topic", "schema", "messages", "rate Hz", "nominal Hz", "gaps", "max gap s",

@@ -138,13 +138,13 @@ def run_score(args: argparse.Namespace) -> int:
 
 
 def _print_pooled(pooled: dict[str, Any]) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.markup import escape
 
     def num(value: float | None, digits: int = 2) -> str:
         return "–" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
 
-    console = Console()
+    console = terminal.console()
     console.print(f"pooled over {len(pooled['trials'])} trial(s), {pooled['pairs']} pair(s), {pooled['windows']} "
                   f"rate windows: mean |error| {num(pooled['mean_abs_error_bpm'], 3)} bpm, relative "
                   f"{num(pooled['relative_error_pct'])} %, Bland–Altman bias {num(pooled['bias_bpm'], 3)} bpm "
@@ -156,7 +156,7 @@ def _print_pooled(pooled: dict[str, Any]) -> None:
 
 
 def _print_report(report: ScoreReport, stored: bool) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
     def num(value: float, digits: int = 2) -> str:
@@ -182,7 +182,7 @@ def _print_report(report: ScoreReport, stored: bool) -> None:
     ]
     for label, cell in rows:
         table.add_row(label, *(cell(p) for p in report.pairs))
-    console = Console()
+    console = terminal.console()
     console.print(table)
     for warning in report.warnings:
         console.print(f"warning: {warning}")
