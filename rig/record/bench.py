@@ -94,7 +94,7 @@ def run_replay(minutes: float, path: Path) -> RecordSummary:
     recorder.start()
     l515 = L515Source(recorder, _Driver())
     radar = X4M05Source(recorder, x4_driver, UwbRecordConfig())
-    robot = RobotBaseSource(recorder, make_base=None, close_base=None)  # type: ignore[arg-type]
+    robot = RobotBaseSource(recorder, loop=None, make_base=None)  # type: ignore[arg-type]  # fed by hand: no loop, no driver
     recorder.add_stats_source("l515", l515.stats)
     t0 = time.monotonic()
 
