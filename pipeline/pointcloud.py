@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from pipeline.segmentation import bounds
+
 
 @dataclass(frozen=True)
 class CloudConfig:
@@ -24,8 +26,16 @@ class CloudConfig:
 
 
 def backproject(depth_m: np.ndarray, mask: np.ndarray, intrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points (N, 3) of the masked pixels with depth, and their pixel indices (N, 2) as (v, u)."""
-    vs, us = np.nonzero(mask & (depth_m > 0))
+    """Camera-frame points (N, 3) of the masked pixels with depth, and their pixel indices (N, 2) as (v, u).
+
+    Only the mask's bounding box is scanned (the same pixels in the same raster order as the whole frame).
+    """
+    box = bounds(mask)
+    if box is None:
+        return np.zeros((0, 3)), np.zeros((0, 2), np.int64)
+    inside = (slice(box[0], box[1] + 1), slice(box[2], box[3] + 1))
+    vs, us = np.nonzero(mask[inside] & (depth_m[inside] > 0))
+    vs, us = vs + box[0], us + box[2]
     z = depth_m[vs, us].astype(np.float64)
     fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
     points = np.stack([(us - cx) * z / fx, (vs - cy) * z / fy, z], axis=1)

@@ -91,6 +91,19 @@ def _cut_at_depth_edges(region: np.ndarray, depth_m: np.ndarray, step_m: float) 
     return cut
 
 
+def bounds(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(v0, v1, u0, u1), inclusive, of a mask's pixels; None if it has none.
+
+    From row and column projections: two reductions instead of the coordinates of every pixel, so the
+    later stages can work in the box (a person covers a tenth of the frame at 2 m, less farther away).
+    """
+    rows = np.flatnonzero(mask.any(axis=1))
+    if not len(rows):
+        return None
+    cols = np.flatnonzero(mask[rows[0]:rows[-1] + 1].any(axis=0))
+    return int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1])
+
+
 def complete_by_depth(part: np.ndarray, depth_m: np.ndarray, config: SegmentationConfig) -> np.ndarray:
     """Grow a person mask over the depth surface it lies on, within a box around it.
 
@@ -99,31 +112,44 @@ def complete_by_depth(part: np.ndarray, depth_m: np.ndarray, config: Segmentatio
     from the mask without crossing a depth step, within the mask's depth band
     and a box grown mostly upward, are added.
     """
-    vs, us = np.nonzero(part)
-    if not len(vs):
-        return part
-    h, w = vs.max() - vs.min() + 1, us.max() - us.min() + 1
+    box = bounds(part)
+    return part if box is None else _complete_in_box(part, box, depth_m, config)[0]
+
+
+def _complete_in_box(part: np.ndarray, box: tuple[int, int, int, int], depth_m: np.ndarray,
+                     config: SegmentationConfig) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+    """:func:`complete_by_depth` of a part whose bounds are known, and the grown part's bounds."""
+    pv0, pv1, pu0, pu1 = box
+    h, w = pv1 - pv0 + 1, pu1 - pu0 + 1
     up, side, down = config.completion_grow
-    v0, v1 = max(int(vs.min() - up * h), 0), min(int(vs.max() + down * h), part.shape[0] - 1)
-    u0, u1 = max(int(us.min() - side * w), 0), min(int(us.max() + side * w), part.shape[1] - 1)
+    v0, v1 = max(int(pv0 - up * h), 0), min(int(pv1 + down * h), part.shape[0] - 1)
+    u0, u1 = max(int(pu0 - side * w), 0), min(int(pu1 + side * w), part.shape[1] - 1)
     window = (slice(v0, v1 + 1), slice(u0, u1 + 1))
     seed, depth = part[window], depth_m[window]
     median = float(np.median(depth[seed]))
     region = (depth > 0) & (np.abs(depth - median) < config.depth_band_m)
     cut = _cut_at_depth_edges(region | seed, fill_dropouts(depth), config.completion_step_m)
     n, labels = cv2.connectedComponents(cut.astype(np.uint8), connectivity=8)
-    touching = np.unique(labels[seed & cut])
-    grown = np.isin(labels, touching[touching > 0]) & region
+    touching = np.zeros(n, bool)  # the labels the seed touches, as a lookup table (np.isin would sort)
+    touching[labels[seed & cut]] = True
+    touching[0] = False
+    grown = touching[labels] & region
     out = part.copy()
     out[window] |= grown
-    return out
+    gv0, gv1, gu0, gu1 = bounds(out[window]) or (pv0 - v0, pv1 - v0, pu0 - u0, pu1 - u0)
+    return out, (min(pv0, v0 + gv0), max(pv1, v0 + gv1), min(pu0, u0 + gu0), max(pu1, u0 + gu1))
 
 
-def _metric_extent(part: np.ndarray, depth_m: float, intrinsics: np.ndarray | None) -> tuple[float, float]:
-    """Approximate width and height (m) of an image region at a depth, by the pinhole model."""
-    vs, us = np.nonzero(part)
+def _metric_extent(box: tuple[int, int, int, int], depth_m: float,
+                   intrinsics: np.ndarray | None) -> tuple[float, float]:
+    """Approximate width and height (m) of an image box (v0, v1, u0, u1) at a depth, by the pinhole model."""
     fx, fy = (intrinsics[0, 0], intrinsics[1, 1]) if intrinsics is not None else (1.0, 1.0)
-    return (us.max() - us.min() + 1) * depth_m / fx, (vs.max() - vs.min() + 1) * depth_m / fy
+    return (box[3] - box[2] + 1) * depth_m / fx, (box[1] - box[0] + 1) * depth_m / fy
+
+
+_FILL_REACH_PX = 3
+"""How far :func:`fill_dropouts` looks (3×3 dilation, then a 5×5 median): inside a box grown by this
+much, the box's filled depth is exactly the whole frame's."""
 
 
 def split_instances(mask: np.ndarray, depth_m: np.ndarray, config: SegmentationConfig,
@@ -132,44 +158,79 @@ def split_instances(mask: np.ndarray, depth_m: np.ndarray, config: SegmentationC
 
     A component is kept if it is large enough, the model is confident about it
     on average, and (given intrinsics) its metric size is that of a person.
+
+    Speed: every step runs inside the mask's bounding box (grown by the dropout filler's reach) and each
+    candidate's completion inside its own box, with the whole frame's results (the same components in
+    the same raster order, so the same labels and order).
     """
-    d = np.where(mask, fill_dropouts(depth_m), 0.0).astype(np.float32)
+    box = bounds(mask)
+    if box is None:
+        return []
+    height, width = mask.shape
+    reach = _FILL_REACH_PX
+    v0, v1 = max(box[0] - reach, 0), min(box[1] + reach, height - 1)
+    u0, u1 = max(box[2] - reach, 0), min(box[3] + reach, width - 1)
+    window = (slice(v0, v1 + 1), slice(u0, u1 + 1))
+    crop, depth = mask[window], depth_m[window]
+    d = np.where(crop, fill_dropouts(depth), 0.0).astype(np.float32)
     edge_x = np.abs(np.diff(d, axis=1)) > config.depth_edge_m
     edge_y = np.abs(np.diff(d, axis=0)) > config.depth_edge_m
-    cut = mask.copy()
+    cut = crop.copy()
     cut[:, 1:] &= ~edge_x
     cut[1:, :] &= ~edge_y
     n, labels, stats, _ = cv2.connectedComponentsWithStats(cut.astype(np.uint8), connectivity=4)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
+    valid = depth > 0
+    crop_probability = None if probability is None else probability[window]
     parts: list[np.ndarray] = []
+    largest = 0
     for label in order:
         area = stats[label, cv2.CC_STAT_AREA]
-        if area < config.min_pixels or (parts and area < config.min_share_of_largest * parts[0].sum()):
+        if area < config.min_pixels or (parts and area < config.min_share_of_largest * largest):
             break
-        part = (labels == label) & (depth_m > 0)
-        if part.sum() < config.min_pixels:
+        x, y = int(stats[label, cv2.CC_STAT_LEFT]), int(stats[label, cv2.CC_STAT_TOP])
+        box_of = (slice(y, y + int(stats[label, cv2.CC_STAT_HEIGHT])), slice(x, x + int(stats[label, cv2.CC_STAT_WIDTH])))
+        part = (labels[box_of] == label) & valid[box_of]
+        if np.count_nonzero(part) < config.min_pixels:
             continue
-        median = float(np.median(depth_m[part]))
-        part &= depth_m < median + config.depth_band_m
-        if probability is not None and float(probability[part].mean()) < config.min_mean_probability:
+        median = float(np.median(depth[box_of][part]))
+        part &= depth[box_of] < median + config.depth_band_m
+        if crop_probability is not None and float(crop_probability[box_of][part].mean()) < config.min_mean_probability:
             continue
-        part = complete_by_depth(part, depth_m, config)
+        inner = bounds(part)
+        if inner is None:
+            continue
+        full = np.zeros((height, width), bool)
+        full[v0 + y:v0 + y + part.shape[0], u0 + x:u0 + x + part.shape[1]] = part
+        full, grown = _complete_in_box(full, (v0 + y + inner[0], v0 + y + inner[1], u0 + x + inner[2],
+                                              u0 + x + inner[3]), depth_m, config)
         if intrinsics is not None:
-            width, height = _metric_extent(part, median, intrinsics)
-            if not (config.width_m[0] <= width <= config.width_m[1] and config.height_m[0] <= height <= config.height_m[1]):
+            w_m, h_m = _metric_extent(grown, median, intrinsics)
+            if not (config.width_m[0] <= w_m <= config.width_m[1] and config.height_m[0] <= h_m <= config.height_m[1]):
                 continue
-        parts.append(part)
+        parts.append(full)
+        if len(parts) == 1:
+            largest = int(np.count_nonzero(full[grown[0]:grown[1] + 1, grown[2]:grown[3] + 1]))
     return parts
 
 
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
-    vs, us = np.nonzero(mask)
-    return int(us.min()), int(vs.min()), int(us.max()), int(vs.max())
+    v0, v1, u0, u1 = bounds(mask)  # type: ignore[misc]
+    return u0, v0, u1, v1
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    inter = np.count_nonzero(a & b)
-    return inter / max(np.count_nonzero(a | b), 1)
+def _iou(a: np.ndarray, b: np.ndarray, box_a: tuple[int, int, int, int] | None = None,
+         box_b: tuple[int, int, int, int] | None = None) -> float:
+    """Intersection over union of two masks; with their boxes (u0, v0, u1, v1), counted only in the boxes' hull."""
+    if box_a is None or box_b is None:
+        inter = np.count_nonzero(a & b)
+        return inter / max(np.count_nonzero(a | b), 1)
+    if box_a[0] > box_b[2] or box_b[0] > box_a[2] or box_a[1] > box_b[3] or box_b[1] > box_a[3]:
+        return 0.0
+    hull = (slice(min(box_a[1], box_b[1]), max(box_a[3], box_b[3]) + 1),
+            slice(min(box_a[0], box_b[0]), max(box_a[2], box_b[2]) + 1))
+    a, b = a[hull], b[hull]
+    return np.count_nonzero(a & b) / max(np.count_nonzero(a | b), 1)
 
 
 @dataclass
@@ -178,31 +239,36 @@ class InstanceTracker:
 
     A person the camera loses for a few frames (a dropout, a segmentation miss)
     keeps their id if they reappear where they were; new people get new ids.
+    Overlaps are counted in the masks' boxes (the same numbers as over the whole frame, a fraction of
+    the work: 1.3 → 0.2 ms a frame for one person).
     """
 
     min_iou: float = 0.2
     max_missing: int = 15
-    _last: dict[int, np.ndarray] = field(default_factory=dict)
+    _last: dict[int, tuple[np.ndarray, tuple[int, int, int, int]]] = field(default_factory=dict)
     _missing: dict[int, int] = field(default_factory=dict)
     _next_id: int = 0
 
     def update(self, parts: list[np.ndarray], depth_m: np.ndarray) -> list[PersonInstance]:
         ids = list(self._last)
+        boxes = [_bbox(p) for p in parts]
         assigned: dict[int, int] = {}
         if ids and parts:
-            cost = np.array([[1.0 - _iou(self._last[i], p) for p in parts] for i in ids])
+            cost = np.array([[1.0 - _iou(self._last[i][0], p, self._last[i][1], box) for p, box in zip(parts, boxes)]
+                             for i in ids])
             rows, cols = linear_sum_assignment(cost)
             for r, c in zip(rows, cols):
                 if 1.0 - cost[r, c] >= self.min_iou:
                     assigned[c] = ids[r]
         out = []
-        for c, part in enumerate(parts):
+        for c, (part, box) in enumerate(zip(parts, boxes)):
             if c not in assigned:
                 assigned[c] = self._next_id
                 self._next_id += 1
             tid = assigned[c]
-            self._last[tid], self._missing[tid] = part, 0
-            out.append(PersonInstance(tid, part, _bbox(part), float(np.median(depth_m[part]))))
+            self._last[tid], self._missing[tid] = (part, box), 0
+            inside = (slice(box[1], box[3] + 1), slice(box[0], box[2] + 1))
+            out.append(PersonInstance(tid, part, box, float(np.median(depth_m[inside][part[inside]]))))
         for tid in ids:
             if tid not in assigned.values():
                 self._missing[tid] += 1

@@ -19,15 +19,21 @@ from rig.simulate import SimulatedTrial, simulate_to_mcap
 L515_RATE_HZ = 30.0
 
 
-def cached_trial(duration_s: float, seed: int) -> Path:
-    """The benchmark's recording, simulated on first use and kept in the user cache."""
+def cached_trial(duration_s: float, seed: int, people: int = 1, distance_m: float = 2.0) -> Path:
+    """The benchmark's recording, simulated on first use and kept in the user cache.
+
+    ``simulate_to_mcap`` writes under a temporary name and renames, so a killed first run leaves no
+    half-written cache behind."""
     base = Path(os.environ.get("RIG_CACHE_DIR") or Path.home() / ".cache" / "lidar-rig") / "bench"
-    path = base / f"speed_l515_{duration_s:g}s_seed{seed}.mcap"
+    base.mkdir(parents=True, exist_ok=True)
+    name = f"speed_l515_{duration_s:g}s_seed{seed}"
+    if people != 1 or distance_m != 2.0:
+        name += f"_{people}p_{distance_m:g}m"
+    path = base / f"{name}.mcap"
     if not path.exists():
-        tmp = path.with_suffix(".partial")
-        simulate_to_mcap(SimulatedTrial(speed_m_s=0.2, distance_m=2.0, duration_s=duration_s, rate_hz=L515_RATE_HZ,
-                                        seed=seed, rate_bpm=15.0), tmp, start_ns=0)
-        tmp.rename(path)
+        simulate_to_mcap(SimulatedTrial(speed_m_s=0.2, distance_m=distance_m, duration_s=duration_s, people=people,
+                                        rate_hz=L515_RATE_HZ, seed=seed, rate_bpm=None if people > 1 else 15.0),
+                         path, start_ns=0)
     return path
 
 
