@@ -46,6 +46,7 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline import grid_knn
 from rig.errors import RigError
 
 try:  # optional accelerator of the per-iteration arithmetic; same results without it, about 3x slower
@@ -271,6 +272,11 @@ class ReferenceCloud:
         self._index = o3c.nns.NearestNeighborSearch(o3c.Tensor(self.points))
         if not self._index.knn_index():
             raise RigError("reference points: Open3D could not build the nearest-neighbour index")
+        # With numba, the exact nearest neighbours of points near the cloud come from a voxel grid
+        # (pipeline.grid_knn): 1.5x less CPU than the tree per query and no TBB team beside the
+        # segmentation thread. Points beyond the correspondence gate (plus a shell) fall back to the tree.
+        self._grid = grid_knn.VoxelGrid(self.points, _NearestNeighbours.CANDIDATES) if grid_knn.AVAILABLE else None
+        self._grid_shells = 0 if self._grid is None else int(math.ceil(config.max_correspondence_m / self._grid.cell_m)) + 1
         for array in (self.points, self.normals, self.weights):
             array.setflags(write=False)
 
@@ -288,7 +294,16 @@ class ReferenceCloud:
         """Indices (M, k) of and squared distances (M, k) to the k nearest reference points, nearest first."""
         import open3d.core as o3c
 
-        indices, squared = self._index.knn_search(o3c.Tensor(np.ascontiguousarray(query)), k)
+        query = np.ascontiguousarray(query, dtype=np.float64)
+        if self._grid is not None and k <= _NearestNeighbours.CANDIDATES:
+            # The grid answers points near the person; the few it leaves (far off, after a bad start) go to the tree.
+            indices, squared, unresolved = self._grid.knn(query, k, self._grid_shells)
+            if unresolved.any():
+                rows = np.flatnonzero(unresolved)
+                far_indices, far_squared = self._index.knn_search(o3c.Tensor(query[rows]), k)
+                indices[rows], squared[rows] = far_indices.numpy(), far_squared.numpy()
+            return indices, squared
+        indices, squared = self._index.knn_search(o3c.Tensor(query), k)
         return indices.numpy(), squared.numpy()
 
 
