@@ -24,8 +24,8 @@ from pipeline import baselines, respiration
 from pipeline.micp import ICPConfig, PairResult, ReferenceCloud, constant_velocity_init, register_pair, roi_weights
 from pipeline.pointcloud import CloudConfig, person_cloud
 from pipeline.roi import RoiSpec, select_roi
-from pipeline.segmentation import (InstanceTracker, PersonInstance, SegmentationConfig, person_mask, segment_probability,
-                                   split_instances)
+from pipeline.segmentation import (InstanceTracker, PersonInstance, SegmentationConfig, mask_box, mask_iou,
+                                   person_mask, segment_probability, split_instances)
 from rig.errors import RigError
 from rig.format import topics
 from rig.recording import DepthFrame
@@ -230,11 +230,25 @@ class Analyzer:
         self.last_stamp: int | None = None
         self.warnings: list[str] = []
         self._probability: np.ndarray | None = None
+        self._model_stamp: int | None = None
+        self._last_parts: list[np.ndarray] = []
+        self.model_runs = 0
+        """Frames the segmentation model ran on (the others reused its probability)."""
         self._seen: dict[int, int] = {}
 
     # -- stage 1: who is where ----------------------------------------------------------------
     def segment(self, frame: DepthFrame) -> list[np.ndarray]:
-        """Person masks of one frame, not yet tracked. Thread-safe: the pipeline runs it one frame ahead."""
+        """Person masks of one frame, not yet tracked. Call it in frame order from one thread at a time (the
+        pipeline runs it one frame ahead in a worker thread); it keeps the model's last probability.
+
+        The model (and its CLAHE input) runs only when its last run is ``model_interval_s`` old; frames in
+        between threshold that probability and split it on their *own* depth: the depth-edge cut, the
+        depth band and the completion over the depth surface move the mask onto where the person is now
+        (the base moves a person by about a pixel in 0.1 s). A frame whose people no longer overlap the
+        previous frame's by ``reuse_min_iou``, or whose count of people changed, is segmented afresh. A
+        gap in the frames (live analysis skipping) is older than the interval, so the model runs.
+        Measured (60 s bench trial, 30 Hz, 1 person at 2 m): segmentation 6.6 → 2.4 ms a frame of CPU.
+        """
         cfg = self.config.segmentation
         started = time.perf_counter()
         if self.config.truth_masks:
@@ -245,15 +259,54 @@ class Analyzer:
             parts = [p for p in parts if p.sum() >= cfg.min_pixels]
             self.timer.add("segment", started)
             return parts
+        fresh = self._model_due(frame)
+        if fresh:
+            self._run_model(frame)
+        started = self.timer.add("segment", started)
+        parts = self._split(frame)
+        if not fresh and self._moved_on(parts):
+            started = self.timer.add("instances", started)
+            self._run_model(frame)
+            started = self.timer.add("segment", started)
+            parts = self._split(frame)
+        self.timer.add("instances", started)
+        self._last_parts = parts
+        return parts
+
+    def _model_due(self, frame: DepthFrame) -> bool:
+        cfg = self.config.segmentation
+        if self._probability is None or self._model_stamp is None or self._probability.shape != frame.depth_m.shape:
+            return True
+        age_s = (frame.stamp_ns - self._model_stamp) * 1e-9
+        return not 0 <= age_s < cfg.model_interval_s
+
+    def _run_model(self, frame: DepthFrame) -> None:
+        cfg = self.config.segmentation
         probability = segment_probability(frame.depth_m, self.segmenter, cfg)
         if self._probability is not None and self._probability.shape == probability.shape and cfg.temporal_weight < 1:
             probability = cfg.temporal_weight * probability + (1 - cfg.temporal_weight) * self._probability
         self._probability = probability
-        started = self.timer.add("segment", started)
-        parts = split_instances(person_mask(probability, frame.depth_m, cfg), frame.depth_m, cfg, probability,
-                               frame.intrinsics)
-        self.timer.add("instances", started)
-        return parts
+        self._model_stamp = frame.stamp_ns
+        self.model_runs += 1
+
+    def _split(self, frame: DepthFrame) -> list[np.ndarray]:
+        cfg = self.config.segmentation
+        assert self._probability is not None
+        return split_instances(person_mask(self._probability, frame.depth_m, cfg), frame.depth_m, cfg,
+                               self._probability, frame.intrinsics)
+
+    def _moved_on(self, parts: list[np.ndarray]) -> bool:
+        """Whether masks split from a reused probability no longer match the previous frame's people."""
+        last = self._last_parts
+        if len(parts) != len(last):
+            return True
+        boxes = [mask_box(p) for p in last]
+        for part in parts:
+            box = mask_box(part)
+            if max((mask_iou(part, other, box, other_box) for other, other_box in zip(last, boxes)), default=0.0) \
+                    < self.config.segmentation.reuse_min_iou:
+                return True
+        return False
 
     # -- stages 2–4 per person ----------------------------------------------------------------
     def _start_track(self, inst: PersonInstance, frame: DepthFrame) -> TargetTrack | None:

@@ -45,6 +45,13 @@ class SegmentationConfig:
     Up finds a missed head, sideways the arms; down stays small so the floor at the feet is not taken."""
     min_share_of_largest: float = 0.2
     """Components smaller than this share of the largest person are fragments (a chair, an arm)."""
+    model_interval_s: float = 0.09
+    """The model runs on a frame when its last run is at least this old; frames in between reuse its
+    (averaged) probability and are split on their own depth (0: every frame). At 30 Hz the model sees
+    every third frame, at 10 Hz every frame. See :meth:`pipeline.analyze.Analyzer.segment`."""
+    reuse_min_iou: float = 0.8
+    """A frame that reused the probability is segmented afresh when one of its people overlaps the
+    previous frame's by less than this, or the number of people changed."""
 
 
 @dataclass
@@ -214,12 +221,13 @@ def split_instances(mask: np.ndarray, depth_m: np.ndarray, config: SegmentationC
     return parts
 
 
-def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """(u0, v0, u1, v1), inclusive, of a non-empty mask (the order of ``PersonInstance.bbox_px``)."""
     v0, v1, u0, u1 = bounds(mask)  # type: ignore[misc]
     return u0, v0, u1, v1
 
 
-def _iou(a: np.ndarray, b: np.ndarray, box_a: tuple[int, int, int, int] | None = None,
+def mask_iou(a: np.ndarray, b: np.ndarray, box_a: tuple[int, int, int, int] | None = None,
          box_b: tuple[int, int, int, int] | None = None) -> float:
     """Intersection over union of two masks; with their boxes (u0, v0, u1, v1), counted only in the boxes' hull."""
     if box_a is None or box_b is None:
@@ -251,10 +259,10 @@ class InstanceTracker:
 
     def update(self, parts: list[np.ndarray], depth_m: np.ndarray) -> list[PersonInstance]:
         ids = list(self._last)
-        boxes = [_bbox(p) for p in parts]
+        boxes = [mask_box(p) for p in parts]
         assigned: dict[int, int] = {}
         if ids and parts:
-            cost = np.array([[1.0 - _iou(self._last[i][0], p, self._last[i][1], box) for p, box in zip(parts, boxes)]
+            cost = np.array([[1.0 - mask_iou(self._last[i][0], p, self._last[i][1], box) for p, box in zip(parts, boxes)]
                              for i in ids])
             rows, cols = linear_sum_assignment(cost)
             for r, c in zip(rows, cols):
