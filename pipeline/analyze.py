@@ -11,6 +11,7 @@ the end, eq. 4 turns the translations into a respiration signal and rate
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from collections.abc import Callable, Iterable
@@ -162,6 +163,10 @@ class AnalysisResult:
     frames_without_person: int
     stage_ms: dict[str, float]
     warnings: list[str] = field(default_factory=list)
+    stage_cpu_ms: dict[str, float] = field(default_factory=dict)
+    """CPU milliseconds per frame of each stage (its thread's CPU clock; not in ``to_json``)."""
+    model_frames: int = 0
+    """Frames the segmentation model ran on."""
     start_ns: int | None = None
     """The first frame's stamp (its ``log_time``): every ``t_s`` of the result counts from here, so
     outputs go back onto the recording's timeline as ``start_ns + t_s``. None when no frame was seen."""
@@ -179,12 +184,28 @@ class AnalysisResult:
 
 
 class _StageTimer:
+    """Wall-clock seconds per stage and, beside them, the CPU seconds of the thread that ran it.
+
+    On a shared machine the wall clock counts the other processes too; the thread's CPU time does
+    not, so the benchmark reports both. The CPU clock is read per thread, so the timer works from the
+    segmentation thread and the main thread at once (each ``add`` pairs with that thread's start)."""
+
     def __init__(self) -> None:
         self.total: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self._cpu_start = threading.local()
+
+    def start(self) -> float:
+        self._cpu_start.value = time.thread_time()
+        return time.perf_counter()
 
     def add(self, stage: str, started: float) -> float:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.thread_time()
         self.total[stage] = self.total.get(stage, 0.0) + (now - started)
+        begun = getattr(self._cpu_start, "value", None)
+        if begun is not None:
+            self.cpu[stage] = self.cpu.get(stage, 0.0) + (cpu - begun)
+        self._cpu_start.value = cpu
         return now
 
 
@@ -250,7 +271,7 @@ class Analyzer:
         Measured (60 s bench trial, 30 Hz, 1 person at 2 m): segmentation 6.6 → 2.4 ms a frame of CPU.
         """
         cfg = self.config.segmentation
-        started = time.perf_counter()
+        started = self.timer.start()
         if self.config.truth_masks:
             if frame.instances is None:
                 raise RigError(f"frame {frame.index}: no simulator instance masks in this recording")
@@ -372,7 +393,9 @@ class Analyzer:
         self.last_stamp = frame.stamp_ns
         self.frames += 1
         t_s = (frame.stamp_ns - self.first_stamp) * 1e-9
+        started = self.timer.start()
         instances = self.tracker.update(parts, frame.depth_m)
+        self.timer.add("track", started)
         if not instances:
             self.frames_without_person += 1
             return
@@ -382,7 +405,7 @@ class Analyzer:
             if track is None and self._seen[inst.track_id] < self.config.reference_after_frames:
                 continue
             if track is None:
-                started = time.perf_counter()
+                started = self.timer.start()
                 new = self._start_track(inst, frame)
                 self.timer.add("reference", started)
                 if new is not None:
@@ -395,7 +418,7 @@ class Analyzer:
                     new.direct.append(baselines.direct_roi_depth(new.reference, new.roi, new.reference.points)
                                       if self.config.baselines else float("nan"))
                 continue
-            started = time.perf_counter()
+            started = self.timer.start()
             source, _ = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.source_cloud)
             started = self.timer.add("cloud", started)
             if len(source) < 50:
@@ -439,8 +462,9 @@ class Analyzer:
         warnings = list(self.warnings)
         if self.frames_without_person:
             warnings.append(f"{self.frames_without_person} of {self.frames} frames had no person and were skipped")
+        stage_cpu_ms = {k: v * 1e3 / max(self.frames, 1) for k, v in self.timer.cpu.items()}
         return AnalysisResult(self.frames, duration, results, self.frames_without_person, stage_ms, warnings,
-                              start_ns=self.first_stamp)
+                              start_ns=self.first_stamp, stage_cpu_ms=stage_cpu_ms, model_frames=self.model_runs)
 
 
 def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = PipelineConfig(), segmenter: Any = None,
