@@ -384,10 +384,24 @@ class Analyzer:
         rc = self.config.relock
         return min(pair.icp.fitness, pair.micp.fitness) < rc.min_fitness
 
-    def process(self, frame: DepthFrame, parts: list[np.ndarray] | None = None) -> None:
-        """Run the pipeline on one frame; ``parts`` are its masks if :meth:`segment` already ran."""
+    def source_clouds(self, frame: DepthFrame, parts: list[np.ndarray]) -> list[np.ndarray]:
+        """The source cloud (SOR-cleaned, thinned) of each part, as :meth:`process` would build it.
+
+        Thread-safe and stateless: the pipeline builds them in the worker thread beside the segmentation,
+        so that the main thread only tracks and registers (the two threads then carry about equal work).
+        """
+        started = self.timer.start()
+        clouds = [person_cloud(frame.depth_m, part, frame.intrinsics, self.config.source_cloud)[0] for part in parts]
+        self.timer.add("cloud", started)
+        return clouds
+
+    def process(self, frame: DepthFrame, parts: list[np.ndarray] | None = None,
+                clouds: list[np.ndarray] | None = None) -> None:
+        """Run the pipeline on one frame; ``parts`` are its masks if :meth:`segment` already ran, ``clouds``
+        their :meth:`source_clouds` if those did too."""
         if parts is None:
             parts = self.segment(frame)
+        ready = {} if clouds is None else {id(part): cloud for part, cloud in zip(parts, clouds)}
         if self.first_stamp is None:
             self.first_stamp = frame.stamp_ns
         self.last_stamp = frame.stamp_ns
@@ -418,9 +432,11 @@ class Analyzer:
                     new.direct.append(baselines.direct_roi_depth(new.reference, new.roi, new.reference.points)
                                       if self.config.baselines else float("nan"))
                 continue
+            source = ready.get(id(inst.mask))
             started = self.timer.start()
-            source, _ = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.source_cloud)
-            started = self.timer.add("cloud", started)
+            if source is None:
+                source, _ = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.source_cloud)
+                started = self.timer.add("cloud", started)
             if len(source) < 50:
                 continue
             pair = self._register(track, source)
@@ -471,11 +487,16 @@ def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = Pipeli
                    progress: Any = None, parallel: bool = True) -> AnalysisResult:
     """Run the pipeline over ``frames``.
 
-    With ``parallel``, segmentation of frame k + 1 runs in a worker thread while
-    frame k is registered (onnxruntime, OpenCV and the numba ICP loops release
-    the GIL): 55.6 vs 43.8 frames/s on 2 cores. A segmentation *process* was
-    measured too and was no faster (44.4 frames/s): the frames' copies between
-    processes cost what the second interpreter lock gains.
+    With ``parallel``, a worker thread reads (decodes) frame k + 1, segments it
+    and builds its people's source clouds while the main thread tracks and
+    registers frame k (onnxruntime, OpenCV and the numba loops release the
+    GIL). Segmentation alone in the worker gave 55.6 vs 43.8 frames/s serial
+    on 2 cores; with the model on every third frame the main thread's share
+    (clouds + ICP/MICP) became the longer one, so decoding and the clouds moved
+    to the worker too: CPU per frame, main 8.3 → 5.5 ms, worker 4.0 → 6.7 ms.
+    A segmentation *process* was measured too and was no faster (44.4
+    frames/s): the frames' copies between processes cost what the second
+    interpreter lock gains.
     """
     analyzer = Analyzer(config, segmenter)
     tick = progress or (lambda: None)
@@ -484,16 +505,21 @@ def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = Pipeli
             analyzer.process(frame)
             tick()
         return analyzer.result()
+    source = iter(frames)
+
+    def ahead() -> tuple[DepthFrame, list[np.ndarray], list[np.ndarray]] | None:
+        # Only this one worker thread advances the iterator, one call at a time.
+        frame = next(source, None)
+        if frame is None:
+            return None
+        parts = analyzer.segment(frame)
+        return frame, parts, analyzer.source_clouds(frame, parts)
+
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="segment") as threads:
-        pending: tuple[DepthFrame, Future] | None = None
-        for frame in frames:
-            ahead = threads.submit(analyzer.segment, frame)
-            if pending is not None:
-                analyzer.process(pending[0], pending[1].result())
-                tick()
-            pending = (frame, ahead)
-        if pending is not None:
-            analyzer.process(pending[0], pending[1].result())
+        pending = threads.submit(ahead)
+        while (item := pending.result()) is not None:
+            pending = threads.submit(ahead)
+            analyzer.process(*item)
             tick()
     return analyzer.result()
 

@@ -309,62 +309,67 @@ class ReferenceCloud:
 
 
 class _FarTable:
-    """Lower bounds on the distance from anywhere to the reference cloud: the outlier certificate.
+    """Which points are certainly beyond the correspondence gate of the reference: the outlier certificate.
 
     A source point farther than ``max_correspondence_m`` from every reference point is no
     correspondence whichever reference point is nearest, so it needs no search. Person clouds carry
-    such points every frame (a third of them on the bench trial: floor, chair and arm pixels the first
-    frame did not have), and each cost a full tree search per iteration. The table holds, per 1 cm
-    cell around the cloud, the Chebyshev distance in cells to the nearest occupied cell (``m``):
-    every reference point is then at least ``(m - 1)`` cells away. Beyond the table the distance to
-    the cloud's bounding box bounds it. Measured: ICP + MICP 5.2 → 3.4 ms of CPU a frame.
+    such points every frame (floor, chair and arm pixels the first frame did not have), and each cost a
+    tree search per iteration. The table marks, per 1 cm cell around the cloud, the cells within ``T``
+    cells (Chebyshev) of an occupied one; a point in an unmarked cell is at least ``T`` cells from every
+    reference point, so ``T = floor(gate / cell) + 1`` certifies it. Beyond the table the distance to
+    the cloud's bounding box bounds it. One 3-D maximum filter per gate (about 8 ms, once per person).
     """
 
     CELL_M = 0.01
-    PAD_M = 0.1
+    PAD_M = 0.06
     MAX_CELLS = 1 << 22
 
     def __init__(self, points: np.ndarray) -> None:
-        from scipy import ndimage
-
         self.box_low, self.box_high = points.min(axis=0), points.max(axis=0)
         extent = self.box_high - self.box_low + 2 * self.PAD_M
         self.cell = max(self.CELL_M, float(np.prod(extent) / self.MAX_CELLS) ** (1 / 3))
         self.low = self.box_low - self.PAD_M
-        self.dims = (np.floor(extent / self.cell).astype(np.int64) + 1)
+        dims = np.floor(extent / self.cell).astype(np.int64) + 1
         ijk = np.floor((points - self.low) / self.cell).astype(np.int64)
-        occupied = np.zeros(tuple(self.dims), bool)
-        occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
-        self.cells = ndimage.distance_transform_cdt(~occupied, metric="chessboard").astype(np.int32)
+        self.occupied = np.zeros(tuple(dims), np.uint8)
+        self.occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = 1
+        self._near: dict[int, np.ndarray] = {}
 
     def far(self, points: np.ndarray, max_distance: float) -> np.ndarray:
         """Bool (M,): points certainly farther than ``max_distance`` from every reference point."""
-        return _far_from(points, self.low, self.cell, self.cells, self.box_low, self.box_high, max_distance)
+        reach = int(math.floor(max_distance / self.cell)) + 1
+        near = self._near.get(reach)
+        if near is None:
+            from scipy import ndimage
+
+            near = ndimage.maximum_filter(self.occupied, size=2 * reach + 1, mode="constant")
+            self._near[reach] = near
+        return _far_from(points, self.low, self.cell, near, self.box_low, self.box_high, max_distance)
 
 
-def _far_from_numpy(points, low, cell, cells, box_low, box_high, max_distance):  # type: ignore[no-untyped-def]
+def _far_from_numpy(points, low, cell, near, box_low, box_high, max_distance):  # type: ignore[no-untyped-def]
     ijk = np.floor((points - low) / cell).astype(np.int64)
-    inside = np.all((ijk >= 0) & (ijk < np.array(cells.shape)), axis=1)
-    bound = np.max(np.maximum(np.maximum(box_low - points, points - box_high), 0.0), axis=1)
+    inside = np.all((ijk >= 0) & (ijk < np.array(near.shape)), axis=1)
+    far = np.max(np.maximum(box_low - points, points - box_high), axis=1) > max_distance
     i, j, k = ijk[inside].T
-    bound[inside] = (cells[i, j, k] - 1) * cell
-    return bound > max_distance
+    far[inside] = near[i, j, k] == 0
+    return far
 
 
-def _far_from_loop(points, low, cell, cells, box_low, box_high, max_distance):  # type: ignore[no-untyped-def]
+def _far_from_loop(points, low, cell, near, box_low, box_high, max_distance):  # type: ignore[no-untyped-def]
     far = np.empty(points.shape[0], dtype=np.bool_)
-    n0, n1, n2 = cells.shape
+    n0, n1, n2 = near.shape
     for p in range(points.shape[0]):
         i = int(math.floor((points[p, 0] - low[0]) / cell))
         j = int(math.floor((points[p, 1] - low[1]) / cell))
         k = int(math.floor((points[p, 2] - low[2]) / cell))
         if 0 <= i < n0 and 0 <= j < n1 and 0 <= k < n2:
-            bound = (cells[i, j, k] - 1) * cell
+            far[p] = near[i, j, k] == 0
         else:
             bound = 0.0
             for a in range(3):
                 bound = max(bound, box_low[a] - points[p, a], points[p, a] - box_high[a])
-        far[p] = bound > max_distance
+            far[p] = bound > max_distance
     return far
 
 
