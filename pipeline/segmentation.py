@@ -49,9 +49,11 @@ class SegmentationConfig:
     """The model runs on a frame when its last run is at least this old; frames in between reuse its
     (averaged) probability and are split on their own depth (0: every frame). At 30 Hz the model sees
     every third frame, at 10 Hz every frame. See :meth:`pipeline.analyze.Analyzer.segment`."""
-    reuse_min_iou: float = 0.8
+    reuse_min_iou: float = 0.6
     """A frame that reused the probability is segmented afresh when one of its people overlaps the
-    previous frame's by less than this, or the number of people changed."""
+    previous frame's by less than this, or the number of people changed. Consecutive masks of a person
+    overlap by 0.75–0.9 even with the model on every frame (the completion over the chair and floor
+    varies with the depth noise), so the threshold sits below that."""
 
 
 @dataclass
