@@ -33,9 +33,13 @@ AVAILABLE = numba is not None
 _MAX_CELLS = 1 << 21
 """Cap on the dense grid (2 M cells, 16 MB of starts); a cloud spread over a room gets bigger cells."""
 _TRIAL_CELL_M = 0.01
+_PER_CELL = 3.0
+"""Points per occupied cell, per neighbour asked for. Larger cells cost more distances, smaller ones more
+cell visits; on the bench trial's clouds (CPU per 2000 queries) k=4: 1.7 ms at 1 per cell, 0.97 at 4,
+0.75 at 12; k=10 (SOR): 4.1 at 1, 1.5 at 10, 1.24 at 30."""
 
 
-def _build_loop(points, k):  # type: ignore[no-untyped-def]
+def _build_loop(points, per_cell):  # type: ignore[no-untyped-def]
     """Cell size, origin, dims, cell starts and the points sorted by cell (a counting sort)."""
     n = points.shape[0]
     low = np.empty(3)
@@ -49,7 +53,7 @@ def _build_loop(points, k):  # type: ignore[no-untyped-def]
     extent = np.maximum(high - low, 1e-6)
     floor_cell = (extent[0] * extent[1] * extent[2] / _MAX_CELLS) ** (1.0 / 3.0)
     # Occupied cells of a trial grid give the spacing; on a surface the points per occupied cell grow with
-    # the square of the cell size. Aim at ~k per cell, so the k nearest lie within the first shell.
+    # the square of the cell size, so one trial gives the size that holds ``per_cell`` points.
     trial = max(_TRIAL_CELL_M, floor_cell)
     dims = np.empty(3, np.int64)
     for a in range(3):
@@ -61,7 +65,7 @@ def _build_loop(points, k):  # type: ignore[no-untyped-def]
         if not seen[c]:
             seen[c] = True
             occupied += 1
-    cell = max(trial * math.sqrt(max(k, 3) / (n / occupied)), floor_cell, 1e-4)
+    cell = max(trial * math.sqrt(per_cell / (n / occupied)), floor_cell, 1e-4)
     for a in range(3):
         dims[a] = int(extent[a] / cell) + 1
     cells = dims[0] * dims[1] * dims[2]
@@ -165,13 +169,15 @@ if numba is not None:
 
 
 class VoxelGrid:
-    """Points sorted into a dense grid of cubic cells sized for ``k`` neighbours (requires numba)."""
+    """Points sorted into a dense grid of cubic cells sized for ``k`` neighbours (requires numba).
 
-    def __init__(self, points: np.ndarray, k: int = 4) -> None:
+    ``per_cell`` overrides the points per occupied cell the size aims at (default 3 k)."""
+
+    def __init__(self, points: np.ndarray, k: int = 4, per_cell: float | None = None) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64)
         if not len(self.points):
             raise ValueError("VoxelGrid of no points")
-        self.cell_m, self.low, self.dims, self.starts, self.order, self.sorted_points = _build(self.points, k)
+        self.cell_m, self.low, self.dims, self.starts, self.order, self.sorted_points = _build(self.points, float(per_cell or _PER_CELL * max(k, 3)))
 
     def knn(self, queries: np.ndarray, k: int, max_shells: int = 1 << 30) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Indices (M, k) into the points and squared distances (M, k), nearest first, and a bool (M,) of the
