@@ -27,8 +27,7 @@ def direct_roi_depth(reference: ReferenceCloud, roi: np.ndarray, aligned_source:
     Negated so that the chest moving toward the camera (inhalation) reads positive,
     like the MICP signal. NaN when no point lands on the RoI.
     """
-    indices, squared = reference.k_nearest(aligned_source, 1)
-    nearest, dist2 = indices[:, 0], squared[:, 0]
+    nearest, dist2 = reference.nearest_within(aligned_source, max_distance_m)  # points beyond it unsearched
     on_roi = (nearest >= 0) & (dist2 <= max_distance_m**2)
     on_roi[on_roi] = roi[nearest[on_roi]]
     if not on_roi.any():

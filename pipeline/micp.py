@@ -291,6 +291,18 @@ class ReferenceCloud:
         other.weights.setflags(write=False)
         return other
 
+    def nearest_within(self, query: np.ndarray, max_distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Index (M,) of and squared distance (M,) to the nearest reference point of each query, exact, except
+        that queries certainly farther than ``max_distance_m`` from the cloud get -1 and inf unsearched."""
+        query = np.ascontiguousarray(query, dtype=np.float64)
+        indices = np.full(len(query), -1, dtype=np.int64)
+        squared = np.full(len(query), np.inf)
+        near = np.flatnonzero(~self._far.far(query, max_distance_m))
+        if near.size:
+            found, found_sq = self.k_nearest(query[near], 1)
+            indices[near], squared[near] = found[:, 0], found_sq[:, 0]
+        return indices, squared
+
     def k_nearest(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Indices (M, k) of and squared distances (M, k) to the k nearest reference points, nearest first."""
         import open3d.core as o3c
