@@ -268,7 +268,12 @@ class Analyzer:
         (the base moves a person by about a pixel in 0.1 s). A frame whose people no longer overlap the
         previous frame's by ``reuse_min_iou``, or whose count of people changed, is segmented afresh. A
         gap in the frames (live analysis skipping) is older than the interval, so the model runs.
-        Measured (60 s bench trial, 30 Hz, 1 person at 2 m): segmentation 6.6 → 2.4 ms a frame of CPU.
+
+        Measured with ``model_interval_s=0.09`` (30 Hz): segmentation 5.3 → 1.8 ms of CPU a frame on the
+        60 s bench trial, but ``rig bench accuracy --quick --rate 30`` moved MICP's median error from 0.83
+        to 1.12 % (5 of 9 cells worse, at 4 m the most: 0.53 → 1.42 % at 20 cm/s, relocks 4 → 29 at
+        10 cm/s), and on three people at 3 m the tracks fragmented until none was long enough to report.
+        So the default runs the model on every frame (``model_interval_s=0``) and this is opt-in.
         """
         cfg = self.config.segmentation
         started = self.timer.start()
@@ -384,24 +389,10 @@ class Analyzer:
         rc = self.config.relock
         return min(pair.icp.fitness, pair.micp.fitness) < rc.min_fitness
 
-    def source_clouds(self, frame: DepthFrame, parts: list[np.ndarray]) -> list[np.ndarray]:
-        """The source cloud (SOR-cleaned, thinned) of each part, as :meth:`process` would build it.
-
-        Thread-safe and stateless: the pipeline builds them in the worker thread beside the segmentation,
-        so that the main thread only tracks and registers (the two threads then carry about equal work).
-        """
-        started = self.timer.start()
-        clouds = [person_cloud(frame.depth_m, part, frame.intrinsics, self.config.source_cloud)[0] for part in parts]
-        self.timer.add("cloud", started)
-        return clouds
-
-    def process(self, frame: DepthFrame, parts: list[np.ndarray] | None = None,
-                clouds: list[np.ndarray] | None = None) -> None:
-        """Run the pipeline on one frame; ``parts`` are its masks if :meth:`segment` already ran, ``clouds``
-        their :meth:`source_clouds` if those did too."""
+    def process(self, frame: DepthFrame, parts: list[np.ndarray] | None = None) -> None:
+        """Run the pipeline on one frame; ``parts`` are its masks if :meth:`segment` already ran."""
         if parts is None:
             parts = self.segment(frame)
-        ready = {} if clouds is None else {id(part): cloud for part, cloud in zip(parts, clouds)}
         if self.first_stamp is None:
             self.first_stamp = frame.stamp_ns
         self.last_stamp = frame.stamp_ns
@@ -432,11 +423,9 @@ class Analyzer:
                     new.direct.append(baselines.direct_roi_depth(new.reference, new.roi, new.reference.points)
                                       if self.config.baselines else float("nan"))
                 continue
-            source = ready.get(id(inst.mask))
             started = self.timer.start()
-            if source is None:
-                source, _ = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.source_cloud)
-                started = self.timer.add("cloud", started)
+            source, _ = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.source_cloud)
+            started = self.timer.add("cloud", started)
             if len(source) < 50:
                 continue
             pair = self._register(track, source)
@@ -487,16 +476,16 @@ def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = Pipeli
                    progress: Any = None, parallel: bool = True) -> AnalysisResult:
     """Run the pipeline over ``frames``.
 
-    With ``parallel``, a worker thread reads (decodes) frame k + 1, segments it
-    and builds its people's source clouds while the main thread tracks and
-    registers frame k (onnxruntime, OpenCV and the numba loops release the
-    GIL). Segmentation alone in the worker gave 55.6 vs 43.8 frames/s serial
-    on 2 cores; with the model on every third frame the main thread's share
-    (clouds + ICP/MICP) became the longer one, so decoding and the clouds moved
-    to the worker too: CPU per frame, main 8.3 → 5.5 ms, worker 4.0 → 6.7 ms.
-    A segmentation *process* was measured too and was no faster (44.4
-    frames/s): the frames' copies between processes cost what the second
-    interpreter lock gains.
+    With ``parallel``, a worker thread reads (decodes) frame k + 1 and segments
+    it while the main thread builds the clouds of frame k and registers them
+    (onnxruntime, OpenCV and the numba loops release the GIL): 55.6 vs 43.8
+    frames/s serial on 2 cores with segmentation alone in the worker. Decoding
+    moved there too (0.6 ms a frame) because after the other speed-ups the
+    two threads' CPU per frame are about equal (bench trial: worker 7.4 ms,
+    main 6.3). The clouds were measured in the worker as well: better only
+    when the model skips frames (``model_interval_s``). A segmentation
+    *process* was no faster (44.4 frames/s): the frames' copies between
+    processes cost what the second interpreter lock gains.
     """
     analyzer = Analyzer(config, segmenter)
     tick = progress or (lambda: None)
@@ -507,13 +496,10 @@ def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = Pipeli
         return analyzer.result()
     source = iter(frames)
 
-    def ahead() -> tuple[DepthFrame, list[np.ndarray], list[np.ndarray]] | None:
+    def ahead() -> tuple[DepthFrame, list[np.ndarray]] | None:
         # Only this one worker thread advances the iterator, one call at a time.
         frame = next(source, None)
-        if frame is None:
-            return None
-        parts = analyzer.segment(frame)
-        return frame, parts, analyzer.source_clouds(frame, parts)
+        return None if frame is None else (frame, analyzer.segment(frame))
 
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="segment") as threads:
         pending = threads.submit(ahead)

@@ -45,10 +45,11 @@ class SegmentationConfig:
     Up finds a missed head, sideways the arms; down stays small so the floor at the feet is not taken."""
     min_share_of_largest: float = 0.2
     """Components smaller than this share of the largest person are fragments (a chair, an arm)."""
-    model_interval_s: float = 0.09
+    model_interval_s: float = 0.0
     """The model runs on a frame when its last run is at least this old; frames in between reuse its
-    (averaged) probability and are split on their own depth (0: every frame). At 30 Hz the model sees
-    every third frame, at 10 Hz every frame. See :meth:`pipeline.analyze.Analyzer.segment`."""
+    (averaged) probability and are split on their own depth (0, the default: every frame; 0.09: every
+    third frame at 30 Hz). See :meth:`pipeline.analyze.Analyzer.segment`: it saves 3.5 ms of CPU a
+    frame but costs accuracy, so it is off unless asked for."""
     reuse_min_iou: float = 0.6
     """A frame that reused the probability is segmented afresh when one of its people overlaps the
     previous frame's by less than this, or the number of people changed. Consecutive masks of a person

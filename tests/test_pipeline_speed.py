@@ -213,18 +213,18 @@ def _frames(rate_hz: float, duration_s: float, people: int = 1, distance_m: floa
 
 def test_the_model_runs_every_interval_and_after_a_gap():
     frames = _frames(30.0, 2.0)
-    analyzer = Analyzer(PipelineConfig(baselines=False), segmenter=_CountingSegmenter())
+    every_third = PipelineConfig(baselines=False, segmentation=SegmentationConfig(model_interval_s=0.09))
+    analyzer = Analyzer(every_third, segmenter=_CountingSegmenter())
     _segment_all(analyzer, frames[:30])
     assert 10 <= analyzer.model_runs <= 11  # frames 0, 3, …, 27 (one more if a reused mask moved on)
     assert analyzer.segmenter.calls == analyzer.model_runs
     runs = analyzer.model_runs
     _segment_all(analyzer, frames[45:46])  # live analysis skipping 15 frames: the probability is 0.5 s old
     assert analyzer.model_runs == runs + 1
-    every = Analyzer(PipelineConfig(baselines=False, segmentation=SegmentationConfig(model_interval_s=0.0)),
-                     segmenter=_CountingSegmenter())
+    every = Analyzer(PipelineConfig(baselines=False), segmenter=_CountingSegmenter())  # the default: every frame
     _segment_all(every, frames[:10])
     assert every.model_runs == 10
-    ten_hz = Analyzer(PipelineConfig(baselines=False), segmenter=_CountingSegmenter())
+    ten_hz = Analyzer(every_third, segmenter=_CountingSegmenter())
     _segment_all(ten_hz, _frames(10.0, 1.0))
     assert ten_hz.model_runs == 10  # 0.1 s apart: every frame
 
@@ -232,7 +232,7 @@ def test_the_model_runs_every_interval_and_after_a_gap():
 def test_a_reused_probability_that_no_longer_fits_is_segmented_afresh():
     """A person who appears between model runs (the count changes) makes the model run on that frame."""
     frames = _frames(30.0, 0.2, people=2, distance_m=2.5)
-    no_averaging = SegmentationConfig(temporal_weight=1.0)  # else a new person needs two model runs to count
+    no_averaging = SegmentationConfig(temporal_weight=1.0, model_interval_s=0.09)  # else a new person needs two runs
     analyzer = Analyzer(PipelineConfig(baselines=False, segmentation=no_averaging), segmenter=_CountingSegmenter())
     first = frames[0].instances.copy()
     first[first == 2] = 0  # the model misses the second person on frame 0 …
