@@ -273,8 +273,10 @@ class ReferenceCloud:
         if not self._index.knn_index():
             raise RigError("reference points: Open3D could not build the nearest-neighbour index")
         # With numba, the exact nearest neighbours of points near the cloud come from a voxel grid
-        # (pipeline.grid_knn): 1.5x less CPU than the tree per query and no TBB team beside the
-        # segmentation thread. Points beyond the correspondence gate (plus a shell) fall back to the tree.
+        # (pipeline.grid_knn), points beyond the gate plus a shell from the tree. With the outlier
+        # certificate (_FarTable) ICP + MICP on the bench trial's first 300 frames took 4.8 ms of CPU a
+        # frame with the tree alone, 4.2 with certificate and tree, 3.8 with certificate and grid (the
+        # grid alone, 5.5, loses: points far off need many shells).
         self._grid = grid_knn.VoxelGrid(self.points, _NearestNeighbours.CANDIDATES) if grid_knn.AVAILABLE else None
         self._grid_shells = 0 if self._grid is None else int(math.ceil(config.max_correspondence_m / self._grid.cell_m)) + 1
         self._far = _FarTable(self.points)
@@ -330,6 +332,7 @@ class _FarTable:
     cells (Chebyshev) of an occupied one; a point in an unmarked cell is at least ``T`` cells from every
     reference point, so ``T = floor(gate / cell) + 1`` certifies it. Beyond the table the distance to
     the cloud's bounding box bounds it. One 3-D maximum filter per gate (about 8 ms, once per person).
+    Measured with the tree: ICP + MICP 4.8 → 4.2 ms of CPU a frame (bench trial, first 300 frames).
     """
 
     CELL_M = 0.01
