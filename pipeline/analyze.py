@@ -480,10 +480,11 @@ def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = Pipeli
     it while the main thread builds the clouds of frame k and registers them
     (onnxruntime, OpenCV and the numba loops release the GIL): 55.6 vs 43.8
     frames/s serial on 2 cores with segmentation alone in the worker. Decoding
-    moved there too (0.6 ms a frame) because after the other speed-ups the
-    two threads' CPU per frame are about equal (bench trial: worker 7.4 ms,
-    main 6.3). The clouds were measured in the worker as well: better only
-    when the model skips frames (``model_interval_s``). A segmentation
+    moved there too (0.6 ms a frame): after the other speed-ups the two
+    threads' shares are about equal (bench trial, CPU a frame: reading and
+    segmentation 7.0 ms, clouds and registration 7.0). The clouds in the
+    worker were measured too: better only when the model skips frames
+    (``model_interval_s``). A segmentation
     *process* was no faster (44.4 frames/s): the frames' copies between
     processes cost what the second interpreter lock gains.
     """

@@ -4,7 +4,7 @@ The trial (30 Hz, 320×240, 20 cm/s at 2 m) is simulated once into a cached
 MCAP file; the timed part reads it back and runs every stage — decoding,
 segmentation, instance split, point cloud + SOR, ICP + MICP — exactly as
 `rig analyze` does, less the two ablation baselines. ``--people 1 3`` adds a
-row for a scene of three seated people (the cost per person). Goals, on 2
+row for a scene of three seated people at 3 m (the cost per person). Goals, on 2
 cores: ≥ 90 frames/s (3× the L515's 30 Hz) for one person, ≥ 30 frames/s for
 three.
 
@@ -29,6 +29,9 @@ from rig.simulate import SimulatedTrial, simulate_to_mcap
 L515_RATE_HZ = 30.0
 GOAL_FPS = {1: 90.0, 3: 30.0}
 """Frames per second each scene must reach; other head counts are measured without a goal."""
+SCENE_DISTANCE_M = {1: 2.0}
+"""Default distance per head count: several people at 3 m (the model merges three seated people at 2 m,
+whose seats are 0.9 m apart, into one; at 3 m it tells them apart on most frames)."""
 
 
 def cached_trial(duration_s: float, seed: int, people: int = 1, distance_m: float = 2.0) -> Path:
@@ -55,7 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--serial", action="store_true", help="no segmentation look-ahead thread")
     parser.add_argument("--people", type=int, nargs="+", default=[1], metavar="N",
                         help="people in the scene, one row each (default 1; e.g. --people 1 3)")
-    parser.add_argument("--distance", type=float, default=2.0, help="of the people from the device, m (default 2)")
+    parser.add_argument("--distance", type=float, default=None,
+                        help="of the people from the device, m (default 2 for one person, 3 for more)")
 
 
 def run_scene(path: Path, serial: bool, progress_label: str) -> dict[str, Any]:
@@ -94,8 +98,9 @@ def bench_speed(args: argparse.Namespace) -> int:
         raise RigError(f"--people {' '.join(map(str, args.people))}: 1–4 people per scene")
     rows = []
     for people in args.people:
-        path = cached_trial(args.duration, args.seed, people, args.distance)
-        row = {"people": people, "distance_m": args.distance, **run_scene(path, args.serial, f"bench speed, {people} p")}
+        distance = args.distance if args.distance is not None else SCENE_DISTANCE_M.get(people, 3.0)
+        path = cached_trial(args.duration, args.seed, people, distance)
+        row = {"people": people, "distance_m": distance, **run_scene(path, args.serial, f"bench speed, {people} p")}
         goal = GOAL_FPS.get(people)
         row["goal_fps"] = goal
         row["goal_met"] = None if goal is None else row["fps"] >= goal
