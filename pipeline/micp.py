@@ -706,7 +706,10 @@ class _Solver:
         Nearest-neighbour ICP on sampled surfaces can alternate between two
         correspondence sets forever (a 2-cycle of some micrometres): the update
         never shrinks, yet no further iteration would change anything.
-        Open3D's relative-RMSE criterion stops there too.
+        Open3D's relative-RMSE criterion stops there too. Points certified beyond the gate (index -1, see
+        :class:`_FarTable`) are no pairs, so only correspondences are compared; this can stop a cycle one
+        iteration earlier than comparing the far points' nearest neighbours did (``rig bench accuracy
+        --quick``: one cell 2.389 → 2.392 %, one 0.607 → 0.606 %, the rest unchanged).
         """
         history = self._history
         cycling = False

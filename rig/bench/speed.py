@@ -12,6 +12,9 @@ Each row reports the wall clock and, beside it, CPU time: per stage (the CPU
 clock of the thread that ran it) and for the whole process. On a machine
 shared with other work the wall clock counts their load too, the CPU times
 much less so; the load average before and after is in the report.
+
+Measured on the 2-core development machine at load average < 2 (issue 11): before 87.4 frames/s for
+one person; after 108.1 and 107.3 for one person, 81.0 and 81.4 for three at 3 m.
 """
 
 from __future__ import annotations
