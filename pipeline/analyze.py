@@ -11,6 +11,7 @@ the end, eq. 4 turns the translations into a respiration signal and rate
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from collections.abc import Callable, Iterable
@@ -24,8 +25,8 @@ from pipeline import baselines, respiration
 from pipeline.micp import ICPConfig, PairResult, ReferenceCloud, constant_velocity_init, register_pair, roi_weights
 from pipeline.pointcloud import CloudConfig, person_cloud
 from pipeline.roi import RoiSpec, select_roi
-from pipeline.segmentation import (InstanceTracker, PersonInstance, SegmentationConfig, person_mask, segment_probability,
-                                   split_instances)
+from pipeline.segmentation import (InstanceTracker, PersonInstance, SegmentationConfig, mask_box, mask_iou,
+                                   person_mask, segment_probability, split_instances)
 from rig.errors import RigError
 from rig.format import topics
 from rig.recording import DepthFrame
@@ -162,6 +163,10 @@ class AnalysisResult:
     frames_without_person: int
     stage_ms: dict[str, float]
     warnings: list[str] = field(default_factory=list)
+    stage_cpu_ms: dict[str, float] = field(default_factory=dict)
+    """CPU milliseconds per frame of each stage (its thread's CPU clock; not in ``to_json``)."""
+    model_frames: int = 0
+    """Frames the segmentation model ran on."""
     start_ns: int | None = None
     """The first frame's stamp (its ``log_time``): every ``t_s`` of the result counts from here, so
     outputs go back onto the recording's timeline as ``start_ns + t_s``. None when no frame was seen."""
@@ -179,12 +184,28 @@ class AnalysisResult:
 
 
 class _StageTimer:
+    """Wall-clock seconds per stage and, beside them, the CPU seconds of the thread that ran it.
+
+    On a shared machine the wall clock counts the other processes too; the thread's CPU time does
+    not, so the benchmark reports both. The CPU clock is read per thread, so the timer works from the
+    segmentation thread and the main thread at once (each ``add`` pairs with that thread's start)."""
+
     def __init__(self) -> None:
         self.total: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self._cpu_start = threading.local()
+
+    def start(self) -> float:
+        self._cpu_start.value = time.thread_time()
+        return time.perf_counter()
 
     def add(self, stage: str, started: float) -> float:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.thread_time()
         self.total[stage] = self.total.get(stage, 0.0) + (now - started)
+        begun = getattr(self._cpu_start, "value", None)
+        if begun is not None:
+            self.cpu[stage] = self.cpu.get(stage, 0.0) + (cpu - begun)
+        self._cpu_start.value = cpu
         return now
 
 
@@ -230,13 +251,32 @@ class Analyzer:
         self.last_stamp: int | None = None
         self.warnings: list[str] = []
         self._probability: np.ndarray | None = None
+        self._model_stamp: int | None = None
+        self._last_parts: list[np.ndarray] = []
+        self.model_runs = 0
+        """Frames the segmentation model ran on (the others reused its probability)."""
         self._seen: dict[int, int] = {}
 
     # -- stage 1: who is where ----------------------------------------------------------------
     def segment(self, frame: DepthFrame) -> list[np.ndarray]:
-        """Person masks of one frame, not yet tracked. Thread-safe: the pipeline runs it one frame ahead."""
+        """Person masks of one frame, not yet tracked. Call it in frame order from one thread at a time (the
+        pipeline runs it one frame ahead in a worker thread); it keeps the model's last probability.
+
+        The model (and its CLAHE input) runs only when its last run is ``model_interval_s`` old; frames in
+        between threshold that probability and split it on their *own* depth: the depth-edge cut, the
+        depth band and the completion over the depth surface move the mask onto where the person is now
+        (the base moves a person by about a pixel in 0.1 s). A frame whose people no longer overlap the
+        previous frame's by ``reuse_min_iou``, or whose count of people changed, is segmented afresh. A
+        gap in the frames (live analysis skipping) is older than the interval, so the model runs.
+
+        Measured with ``model_interval_s=0.09`` (30 Hz): segmentation 5.3 → 1.8 ms of CPU a frame on the
+        60 s bench trial, but ``rig bench accuracy --quick --rate 30`` moved MICP's median error from 0.83
+        to 1.12 % (5 of 9 cells worse, at 4 m the most: 0.53 → 1.42 % at 20 cm/s, relocks 4 → 29 at
+        10 cm/s), and on three people at 3 m the tracks fragmented until none was long enough to report.
+        So the default runs the model on every frame (``model_interval_s=0``) and this is opt-in.
+        """
         cfg = self.config.segmentation
-        started = time.perf_counter()
+        started = self.timer.start()
         if self.config.truth_masks:
             if frame.instances is None:
                 raise RigError(f"frame {frame.index}: no simulator instance masks in this recording")
@@ -245,15 +285,54 @@ class Analyzer:
             parts = [p for p in parts if p.sum() >= cfg.min_pixels]
             self.timer.add("segment", started)
             return parts
+        fresh = self._model_due(frame)
+        if fresh:
+            self._run_model(frame)
+        started = self.timer.add("segment", started)
+        parts = self._split(frame)
+        if not fresh and self._moved_on(parts):
+            started = self.timer.add("instances", started)
+            self._run_model(frame)
+            started = self.timer.add("segment", started)
+            parts = self._split(frame)
+        self.timer.add("instances", started)
+        self._last_parts = parts
+        return parts
+
+    def _model_due(self, frame: DepthFrame) -> bool:
+        cfg = self.config.segmentation
+        if self._probability is None or self._model_stamp is None or self._probability.shape != frame.depth_m.shape:
+            return True
+        age_s = (frame.stamp_ns - self._model_stamp) * 1e-9
+        return not 0 <= age_s < cfg.model_interval_s
+
+    def _run_model(self, frame: DepthFrame) -> None:
+        cfg = self.config.segmentation
         probability = segment_probability(frame.depth_m, self.segmenter, cfg)
         if self._probability is not None and self._probability.shape == probability.shape and cfg.temporal_weight < 1:
             probability = cfg.temporal_weight * probability + (1 - cfg.temporal_weight) * self._probability
         self._probability = probability
-        started = self.timer.add("segment", started)
-        parts = split_instances(person_mask(probability, frame.depth_m, cfg), frame.depth_m, cfg, probability,
-                               frame.intrinsics)
-        self.timer.add("instances", started)
-        return parts
+        self._model_stamp = frame.stamp_ns
+        self.model_runs += 1
+
+    def _split(self, frame: DepthFrame) -> list[np.ndarray]:
+        cfg = self.config.segmentation
+        assert self._probability is not None
+        return split_instances(person_mask(self._probability, frame.depth_m, cfg), frame.depth_m, cfg,
+                               self._probability, frame.intrinsics)
+
+    def _moved_on(self, parts: list[np.ndarray]) -> bool:
+        """Whether masks split from a reused probability no longer match the previous frame's people."""
+        last = self._last_parts
+        if len(parts) != len(last):
+            return True
+        boxes = [mask_box(p) for p in last]
+        for part in parts:
+            box = mask_box(part)
+            if max((mask_iou(part, other, box, other_box) for other, other_box in zip(last, boxes)), default=0.0) \
+                    < self.config.segmentation.reuse_min_iou:
+                return True
+        return False
 
     # -- stages 2–4 per person ----------------------------------------------------------------
     def _start_track(self, inst: PersonInstance, frame: DepthFrame) -> TargetTrack | None:
@@ -319,7 +398,9 @@ class Analyzer:
         self.last_stamp = frame.stamp_ns
         self.frames += 1
         t_s = (frame.stamp_ns - self.first_stamp) * 1e-9
+        started = self.timer.start()
         instances = self.tracker.update(parts, frame.depth_m)
+        self.timer.add("track", started)
         if not instances:
             self.frames_without_person += 1
             return
@@ -329,7 +410,7 @@ class Analyzer:
             if track is None and self._seen[inst.track_id] < self.config.reference_after_frames:
                 continue
             if track is None:
-                started = time.perf_counter()
+                started = self.timer.start()
                 new = self._start_track(inst, frame)
                 self.timer.add("reference", started)
                 if new is not None:
@@ -342,7 +423,7 @@ class Analyzer:
                     new.direct.append(baselines.direct_roi_depth(new.reference, new.roi, new.reference.points)
                                       if self.config.baselines else float("nan"))
                 continue
-            started = time.perf_counter()
+            started = self.timer.start()
             source, _ = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.source_cloud)
             started = self.timer.add("cloud", started)
             if len(source) < 50:
@@ -386,18 +467,25 @@ class Analyzer:
         warnings = list(self.warnings)
         if self.frames_without_person:
             warnings.append(f"{self.frames_without_person} of {self.frames} frames had no person and were skipped")
+        stage_cpu_ms = {k: v * 1e3 / max(self.frames, 1) for k, v in self.timer.cpu.items()}
         return AnalysisResult(self.frames, duration, results, self.frames_without_person, stage_ms, warnings,
-                              start_ns=self.first_stamp)
+                              start_ns=self.first_stamp, stage_cpu_ms=stage_cpu_ms, model_frames=self.model_runs)
 
 
 def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = PipelineConfig(), segmenter: Any = None,
                    progress: Any = None, parallel: bool = True) -> AnalysisResult:
     """Run the pipeline over ``frames``.
 
-    With ``parallel``, segmentation of frame k + 1 runs in a worker thread while
-    frame k is registered (onnxruntime, OpenCV and the numba ICP loops release
-    the GIL): 55.6 vs 43.8 frames/s on 2 cores. A segmentation *process* was
-    measured too and was no faster (44.4 frames/s): the frames' copies between
+    With ``parallel``, a worker thread reads (decodes) frame k + 1 and segments
+    it while the main thread builds the clouds of frame k and registers them
+    (onnxruntime, OpenCV and the numba loops release the GIL): 55.6 vs 43.8
+    frames/s serial on 2 cores with segmentation alone in the worker. Decoding
+    moved there too (0.6 ms a frame): after the other speed-ups the two
+    threads' shares are about equal (bench trial, CPU a frame: reading and
+    segmentation 7.0 ms, clouds and registration 7.0). The clouds in the
+    worker were measured too: better only when the model skips frames
+    (``model_interval_s``). A segmentation
+    *process* was no faster (44.4 frames/s): the frames' copies between
     processes cost what the second interpreter lock gains.
     """
     analyzer = Analyzer(config, segmenter)
@@ -407,16 +495,18 @@ def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = Pipeli
             analyzer.process(frame)
             tick()
         return analyzer.result()
+    source = iter(frames)
+
+    def ahead() -> tuple[DepthFrame, list[np.ndarray]] | None:
+        # Only this one worker thread advances the iterator, one call at a time.
+        frame = next(source, None)
+        return None if frame is None else (frame, analyzer.segment(frame))
+
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="segment") as threads:
-        pending: tuple[DepthFrame, Future] | None = None
-        for frame in frames:
-            ahead = threads.submit(analyzer.segment, frame)
-            if pending is not None:
-                analyzer.process(pending[0], pending[1].result())
-                tick()
-            pending = (frame, ahead)
-        if pending is not None:
-            analyzer.process(pending[0], pending[1].result())
+        pending = threads.submit(ahead)
+        while (item := pending.result()) is not None:
+            pending = threads.submit(ahead)
+            analyzer.process(*item)
             tick()
     return analyzer.result()
 

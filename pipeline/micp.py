@@ -46,6 +46,7 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline import grid_knn
 from rig.errors import RigError
 
 try:  # optional accelerator of the per-iteration arithmetic; same results without it, about 3x slower
@@ -271,6 +272,14 @@ class ReferenceCloud:
         self._index = o3c.nns.NearestNeighborSearch(o3c.Tensor(self.points))
         if not self._index.knn_index():
             raise RigError("reference points: Open3D could not build the nearest-neighbour index")
+        # With numba, the exact nearest neighbours of points near the cloud come from a voxel grid
+        # (pipeline.grid_knn), points beyond the gate plus a shell from the tree. With the outlier
+        # certificate (_FarTable) ICP + MICP on the bench trial's first 300 frames took 4.8 ms of CPU a
+        # frame with the tree alone, 4.2 with certificate and tree, 3.8 with certificate and grid (the
+        # grid alone, 5.5, loses: points far off need many shells).
+        self._grid = grid_knn.VoxelGrid(self.points, _NearestNeighbours.CANDIDATES) if grid_knn.AVAILABLE else None
+        self._grid_shells = 0 if self._grid is None else int(math.ceil(config.max_correspondence_m / self._grid.cell_m)) + 1
+        self._far = _FarTable(self.points)
         for array in (self.points, self.normals, self.weights):
             array.setflags(write=False)
 
@@ -284,12 +293,99 @@ class ReferenceCloud:
         other.weights.setflags(write=False)
         return other
 
+    def nearest_within(self, query: np.ndarray, max_distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Index (M,) of and squared distance (M,) to the nearest reference point of each query, exact, except
+        that queries certainly farther than ``max_distance_m`` from the cloud get -1 and inf unsearched."""
+        query = np.ascontiguousarray(query, dtype=np.float64)
+        indices = np.full(len(query), -1, dtype=np.int64)
+        squared = np.full(len(query), np.inf)
+        near = np.flatnonzero(~self._far.far(query, max_distance_m))
+        if near.size:
+            found, found_sq = self.k_nearest(query[near], 1)
+            indices[near], squared[near] = found[:, 0], found_sq[:, 0]
+        return indices, squared
+
     def k_nearest(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Indices (M, k) of and squared distances (M, k) to the k nearest reference points, nearest first."""
         import open3d.core as o3c
 
-        indices, squared = self._index.knn_search(o3c.Tensor(np.ascontiguousarray(query)), k)
+        query = np.ascontiguousarray(query, dtype=np.float64)
+        if self._grid is not None and k <= _NearestNeighbours.CANDIDATES:
+            # The grid answers points near the person; the few it leaves (far off, after a bad start) go to the tree.
+            indices, squared, unresolved = self._grid.knn(query, k, self._grid_shells)
+            if unresolved.any():
+                rows = np.flatnonzero(unresolved)
+                far_indices, far_squared = self._index.knn_search(o3c.Tensor(query[rows]), k)
+                indices[rows], squared[rows] = far_indices.numpy(), far_squared.numpy()
+            return indices, squared
+        indices, squared = self._index.knn_search(o3c.Tensor(query), k)
         return indices.numpy(), squared.numpy()
+
+
+class _FarTable:
+    """Which points are certainly beyond the correspondence gate of the reference: the outlier certificate.
+
+    A source point farther than ``max_correspondence_m`` from every reference point is no
+    correspondence whichever reference point is nearest, so it needs no search. Person clouds carry
+    such points every frame (floor, chair and arm pixels the first frame did not have), and each cost a
+    tree search per iteration. The table marks, per 1 cm cell around the cloud, the cells within ``T``
+    cells (Chebyshev) of an occupied one; a point in an unmarked cell is at least ``T`` cells from every
+    reference point, so ``T = floor(gate / cell) + 1`` certifies it. Beyond the table the distance to
+    the cloud's bounding box bounds it. One 3-D maximum filter per gate (about 8 ms, once per person).
+    Measured with the tree: ICP + MICP 4.8 → 4.2 ms of CPU a frame (bench trial, first 300 frames).
+    """
+
+    CELL_M = 0.01
+    PAD_M = 0.06
+    MAX_CELLS = 1 << 22
+
+    def __init__(self, points: np.ndarray) -> None:
+        self.box_low, self.box_high = points.min(axis=0), points.max(axis=0)
+        extent = self.box_high - self.box_low + 2 * self.PAD_M
+        self.cell = max(self.CELL_M, float(np.prod(extent) / self.MAX_CELLS) ** (1 / 3))
+        self.low = self.box_low - self.PAD_M
+        dims = np.floor(extent / self.cell).astype(np.int64) + 1
+        ijk = np.floor((points - self.low) / self.cell).astype(np.int64)
+        self.occupied = np.zeros(tuple(dims), np.uint8)
+        self.occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = 1
+        self._near: dict[int, np.ndarray] = {}
+
+    def far(self, points: np.ndarray, max_distance: float) -> np.ndarray:
+        """Bool (M,): points certainly farther than ``max_distance`` from every reference point."""
+        reach = int(math.floor(max_distance / self.cell)) + 1
+        near = self._near.get(reach)
+        if near is None:
+            from scipy import ndimage
+
+            near = ndimage.maximum_filter(self.occupied, size=2 * reach + 1, mode="constant")
+            self._near[reach] = near
+        return _far_from(points, self.low, self.cell, near, self.box_low, self.box_high, max_distance)
+
+
+def _far_from_numpy(points, low, cell, near, box_low, box_high, max_distance):  # type: ignore[no-untyped-def]
+    ijk = np.floor((points - low) / cell).astype(np.int64)
+    inside = np.all((ijk >= 0) & (ijk < np.array(near.shape)), axis=1)
+    far = np.max(np.maximum(box_low - points, points - box_high), axis=1) > max_distance
+    i, j, k = ijk[inside].T
+    far[inside] = near[i, j, k] == 0
+    return far
+
+
+def _far_from_loop(points, low, cell, near, box_low, box_high, max_distance):  # type: ignore[no-untyped-def]
+    far = np.empty(points.shape[0], dtype=np.bool_)
+    n0, n1, n2 = near.shape
+    for p in range(points.shape[0]):
+        i = int(math.floor((points[p, 0] - low[0]) / cell))
+        j = int(math.floor((points[p, 1] - low[1]) / cell))
+        k = int(math.floor((points[p, 2] - low[2]) / cell))
+        if 0 <= i < n0 and 0 <= j < n1 and 0 <= k < n2:
+            far[p] = near[i, j, k] == 0
+        else:
+            bound = 0.0
+            for a in range(3):
+                bound = max(bound, box_low[a] - points[p, a], points[p, a] - box_high[a])
+            far[p] = bound > max_distance
+    return far
 
 
 class _NearestNeighbours:
@@ -321,9 +417,17 @@ class _NearestNeighbours:
         self.index = np.zeros(count, dtype=np.int64)
         self.queried = 0  # points sent to the index, for the benchmark
 
-    def update(self, points: np.ndarray) -> np.ndarray:
-        """Index (M,) of the exact nearest reference point of each point; valid until the next update."""
+    def update(self, points: np.ndarray, max_distance: float | None = None) -> np.ndarray:
+        """Index (M,) of the exact nearest reference point of each point; valid until the next update.
+
+        With ``max_distance``, points certainly farther than that from the reference get -1 instead
+        (they cannot be correspondences) and are not searched.
+        """
         stale = _nearest_candidate(points, self.anchors, self.margin_sq, self.candidates, self.reference.points, self.index)
+        if max_distance is not None:
+            far = self.reference._far.far(points, max_distance)
+            stale &= ~far
+            self.index[far] = -1
         rows = np.flatnonzero(stale)
         if rows.size:
             fresh = points[rows]
@@ -386,7 +490,7 @@ def _normal_equations_numpy(
     """
     offsets = moved - ref_points[matched]
     squared = np.einsum("ij,ij->i", offsets, offsets)
-    inlier = squared <= max_sq
+    inlier = (squared <= max_sq) & (matched >= 0)
     count = int(np.count_nonzero(inlier))
     if count < len(moved):
         moved, matched, offsets, squared = moved[inlier], matched[inlier], offsets[inlier], squared[inlier]
@@ -446,6 +550,8 @@ def _normal_equations_loop(moved, matched, ref_points, ref_normals, weights_sq, 
     count, squared_sum, weight_sum = 0, 0.0, 0.0
     for i in range(moved.shape[0]):
         j = matched[i]
+        if j < 0:  # certainly beyond the gate (see _FarTable)
+            continue
         x0, x1, x2 = moved[i, 0], moved[i, 1], moved[i, 2]
         d0, d1, d2 = x0 - ref_points[j, 0], x1 - ref_points[j, 1], x2 - ref_points[j, 2]
         squared = d0 * d0 + d1 * d1 + d2 * d2
@@ -481,8 +587,10 @@ if numba is not None:
     _move = numba.njit(cache=True, nogil=True)(_move_loop)
     _nearest_candidate = numba.njit(cache=True, nogil=True)(_nearest_candidate_loop)
     _normal_equations = numba.njit(cache=True, nogil=True)(_normal_equations_loop)
+    _far_from = numba.njit(cache=True, nogil=True)(_far_from_loop)
 else:  # pragma: no cover
     _move, _nearest_candidate, _normal_equations = _move_numpy, _nearest_candidate_numpy, _normal_equations_numpy
+    _far_from = _far_from_numpy
 
 
 # --------------------------------------------------------------------------
@@ -598,7 +706,10 @@ class _Solver:
         Nearest-neighbour ICP on sampled surfaces can alternate between two
         correspondence sets forever (a 2-cycle of some micrometres): the update
         never shrinks, yet no further iteration would change anything.
-        Open3D's relative-RMSE criterion stops there too.
+        Open3D's relative-RMSE criterion stops there too. Points certified beyond the gate (index -1, see
+        :class:`_FarTable`) are no pairs, so only correspondences are compared; this can stop a cycle one
+        iteration earlier than comparing the far points' nearest neighbours did (``rig bench accuracy
+        --quick``: one cell 2.389 → 2.392 %, one 0.607 → 0.606 %, the rest unchanged).
         """
         history = self._history
         cycling = False
@@ -648,7 +759,7 @@ def _run_lockstep(reference: ReferenceCloud, source: np.ndarray, solvers: list[_
     while active:
         for solver in active:
             moved = solver.move(source)
-            solver.step(reference, moved, neighbours.update(moved), source_reach, config)
+            solver.step(reference, moved, neighbours.update(moved, config.max_correspondence_m), source_reach, config)
         active = [s for s in active if not s.converged and s.iterations < config.max_iterations]
     return neighbours.queried
 
