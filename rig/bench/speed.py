@@ -117,10 +117,10 @@ def bench_speed(args: argparse.Namespace) -> int:
 
 
 def _print(rows: list[dict[str, Any]]) -> None:
-    from rich.console import Console
+    from rig import terminal
     from rich.table import Table
 
-    console = Console()
+    console = terminal.console()
     stages = list(dict.fromkeys(k for r in rows for k in r["stages_ms"]))
     table = Table(title=f"Pipeline speed — {rows[0]['frames']} L515 frames (320×240, 30 Hz), ms / frame "
                         "(wall clock | CPU of its thread)")
