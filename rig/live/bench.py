@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from rig import strict_json
+from rig.record.bench import Periodic
 
 DEPTH_HZ = 30.0
 TELEMETRY_HZ = 20.0
@@ -72,22 +73,6 @@ def render_loop() -> tuple[list[np.ndarray], Any, float, np.ndarray, np.ndarray,
     baseband = synthesize_frames(range_m, np.array([[t.range_m] for t in targets]),
                                  np.array([[t.amplitude] for t in targets]), synthesis, np.random.default_rng(3))
     return depth, intr, model.depth_unit_m, baseband.astype(np.complex64), range_m, radar_hz
-
-
-class _Periodic(threading.Thread):
-    """Calls ``tick(k)`` at ``rate_hz`` on an absolute schedule until stopped (late ticks run at once)."""
-
-    def __init__(self, name: str, rate_hz: float, tick: Any, stop: threading.Event) -> None:
-        super().__init__(name=name, daemon=True)
-        self.rate_hz, self.tick, self.stop_event = rate_hz, tick, stop
-
-    def run(self) -> None:
-        start, k = time.monotonic(), 0
-        while not self.stop_event.is_set():
-            if self.stop_event.wait(max(start + k / self.rate_hz - time.monotonic(), 0.0)):
-                return
-            self.tick(k)
-            k += 1
 
 
 def _cpu_times() -> list[tuple[float, float]] | None:
@@ -164,8 +149,8 @@ def run_live_bench(duration_s: float, path: Path, progress: Any = None) -> dict[
             robot.clock.add(ProbeSample(h - 0.004, d - 0.002, d - 0.002, h))
 
     stop = threading.Event()
-    threads = [_Periodic("bench-depth", DEPTH_HZ, depth_tick, stop), _Periodic("bench-uwb", radar_hz, radar_tick, stop),
-               _Periodic("bench-robot", TELEMETRY_HZ, robot_tick, stop)]
+    threads = [Periodic("bench-depth", DEPTH_HZ, depth_tick, stop), Periodic("bench-uwb", radar_hz, radar_tick, stop),
+               Periodic("bench-robot", TELEMETRY_HZ, robot_tick, stop)]
     cpu0, proc0, wall0 = _cpu_times(), time.process_time(), time.monotonic()
     for t in threads:
         t.start()

@@ -53,8 +53,9 @@ def _depth_frames(n: int) -> tuple[list[np.ndarray], Any]:
     return frames, intr
 
 
-class _Periodic(threading.Thread):
-    """Calls ``tick(k)`` at ``rate_hz`` on an absolute schedule until stopped."""
+class Periodic(threading.Thread):
+    """Calls ``tick(k)`` at ``rate_hz`` on an absolute schedule until stopped (late ticks run at once): how the
+    benches feed the recorder at the devices' rates (also :mod:`rig.live.bench`)."""
 
     def __init__(self, name: str, rate_hz: float, tick: Any, stop: threading.Event) -> None:
         super().__init__(name=name, daemon=True)
@@ -128,8 +129,8 @@ def run_replay(minutes: float, path: Path) -> RecordSummary:
             robot.clock.add(ProbeSample(h - 0.004, d - 0.002, d - 0.002, h))
 
     stop = threading.Event()
-    threads = [_Periodic("bench-depth", 30.0, depth_tick, stop), _Periodic("bench-uwb", 17.0, radar_tick, stop),
-               _Periodic("bench-robot", 20.0, robot_tick, stop)]
+    threads = [Periodic("bench-depth", 30.0, depth_tick, stop), Periodic("bench-uwb", 17.0, radar_tick, stop),
+               Periodic("bench-robot", 20.0, robot_tick, stop)]
     for t in threads:
         t.start()
     stop.wait(minutes * 60.0)
