@@ -46,7 +46,7 @@ test-hardware: model
 
 bench: model
 	$(RIG) bench accuracy --quick
-	$(RIG) bench speed
+	$(RIG) bench speed --people 1 3
 
 clean:
 	rm -rf $(VENV) build *.egg-info
