@@ -412,11 +412,26 @@ EXIT_CODES = """exit codes (every command):
   130  interrupted (Ctrl-C or SIGTERM); what was recorded is kept and catalogued"""
 
 
+class UsageError(Exception):
+    """A command line argparse refused: its usage and message, so ``--json`` can still answer in JSON."""
+
+    def __init__(self, usage: str, message: str) -> None:
+        super().__init__(message)
+        self.usage, self.message = usage, message
+
+
+class RigParser(argparse.ArgumentParser):
+    """argparse, but a refused command line raises :class:`UsageError` instead of exiting from deep inside."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UsageError(self.format_usage(), f"{self.prog}: error: {message}")
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; ``argv`` (default: sys.argv) decides which benchmark's options are loaded."""
     global _ARGV
     _ARGV = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")][:2]
-    parser = argparse.ArgumentParser(
+    parser = RigParser(
         prog="rig", parents=[_shared(defaults=True)],
         description="lidar-rig: contactless respiration sensing with a moving LiDAR (ICP/MICP).",
         epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -446,7 +461,15 @@ def _run(args: argparse.Namespace, argv: list[str] | None) -> tuple[int, str | N
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as exc:  # exit 2 as argparse would, and under --json still one JSON object
+        sys.stderr.write(exc.usage + exc.message + "\n")
+        if "--json" in (sys.argv[1:] if argv is None else argv):
+            from rig import strict_json
+
+            strict_json.emit({"command": None, "exit_code": 2, "error": exc.message.split(": error: ", 1)[-1]})
+        return 2
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",

@@ -99,6 +99,16 @@ def test_json_is_one_strict_object_on_stdout_even_for_errors(tmp_path: Path, cap
     assert _strict(capsys.readouterr().out)["path"].endswith(".onnx")
 
 
+def test_a_refused_command_line_is_exit_2_and_under_json_still_one_object(capsys) -> None:
+    assert cli.main(["sessions", "list", "--bogus", "--json"]) == 2
+    out = capsys.readouterr()
+    assert _strict(out.out) == {"command": None, "exit_code": 2, "error": "unrecognized arguments: --bogus"}
+    assert out.err.startswith("usage: rig") and out.err.rstrip().endswith("rig: error: unrecognized arguments: --bogus")
+    assert cli.main(["bench", "nosuch"]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and "invalid choice: 'nosuch'" in out.err
+
+
 def test_json_of_inspect_and_sessions_parses_strictly(tmp_path: Path, capsys) -> None:
     trial = tmp_path / "t.mcap"
     with recording.RecordingWriter(trial) as writer:  # one depth frame: rates are undefined (NaN before)

@@ -102,9 +102,8 @@ def test_unreachable_device_and_bad_usage_exit_2_with_one_line(capsys: pytest.Ca
     assert capsys.readouterr().err.strip() == "rig: error: --sim-defect needs --sim"
     assert main(["check", "x4m05", "--sim", "--stream-s", "0.1"]) == 2
     assert "--stream-s 0.1: must be 1–600 s" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        main(["check", "x4m05", "--sim", "--port", "/dev/ttyACM0"])
-    assert exc.value.code == 2
+    assert main(["check", "x4m05", "--sim", "--port", "/dev/ttyACM0"]) == 2  # argparse: mutually exclusive
+    assert "not allowed with argument" in capsys.readouterr().err
 
 
 def test_unknown_defect_names_are_refused() -> None:
