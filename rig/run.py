@@ -381,6 +381,7 @@ class LiveRig:
     def _score(self, trial_id: str, path: Path, conditions: TrialConditions, analyses: Sequence[Analysis]) -> dict[str, Any]:
         from rig.pipeline_outputs import outputs_path, write_pipeline_outputs
         from rig.score import catalog_scores, match_respiration, score_matched, score_path
+        from rig.score.cli import gate_scored
 
         self.console.note(f"{conditions.name}: scoring against the UWB reference … (Ctrl-C leaves it for --resume)")
         try:
@@ -397,18 +398,9 @@ class LiveRig:
         except RigError as exc:
             scores = {"error": str(exc)}
         self.archive.set_scores(trial_id, scores)
-        self._gate_scored(trial_id, scores)
+        # The scoring step's gate: the recording's numbers plus tracking and RoI, as rig score gates them.
+        gate_scored(self.archive, trial_id, path, scores)
         return scores
-
-    def _gate_scored(self, trial_id: str, scores: dict[str, Any]) -> None:
-        """The scoring step's gate: the recording's numbers plus the scored people's tracking and RoI."""
-        tracking = gates.tracking_from_scores(scores)
-        if tracking is None:
-            return
-        measured = gates.TrialQuality.from_json(self.archive.trial(trial_id).quality)
-        measured.tracking = tracking
-        limits = self.device_set.profile.quality
-        self.archive.set_quality(trial_id, gates.catalog_json(measured, gates.judge(measured, limits), limits))
 
 
 # -- the whole run ------------------------------------------------------------------------------

@@ -107,7 +107,7 @@ def run_report(args: argparse.Namespace) -> int:
     config = ScoreConfig(pipeline=PipelineConfig(truth_masks=args.truth_masks),
                          window_s=args.window or defaults.window_s, hop_s=args.hop or defaults.hop_s)
     page = build_report(args.session, args.root, args.output, config, refresh=args.refresh,
-                        include_degraded=getattr(args, "include_degraded", False), force=getattr(args, "force", False))
+                        include_degraded=args.include_degraded, force=args.force)
     print(page)
     if args.json:
         from rig import strict_json

@@ -120,10 +120,8 @@ def pool(entries: list[TrialEntry], window_s: float, include_degraded: bool = Fa
     result = Pooled(include_degraded, [e.trial.name for e in counted], left_out)
     for e in counted:
         result.scores += scores[e.trial.name]
-    scored = {e.trial.name for e in counted}
     for attribute in ("speed_m_s", "distance_m"):
-        values = sorted({getattr(e, attribute) for e in counted
-                         if e.trial.name in scored and getattr(e, attribute) is not None})
+        values = sorted({getattr(e, attribute) for e in counted if getattr(e, attribute) is not None})
         if len(values) >= 2:
             result.varied[attribute] = values
     people = sorted({s.person for s in result.scores if s.method == "micp"})

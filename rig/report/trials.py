@@ -8,6 +8,7 @@ left out of pooled statistics unless the report is asked to include it.
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 from dataclasses import dataclass, field
@@ -70,12 +71,13 @@ class TrialEntry:
     @property
     def quality(self) -> dict[str, Any] | None:
         """The data-quality gates' measured numbers (absent in archives from before the gates)."""
-        value = getattr(self.trial, "quality", None)
+        value = self.trial.quality
         return value if isinstance(value, dict) and value else None
 
-    @property
+    @functools.cached_property
     def odometry_offset_s(self) -> float:
-        """How much later the odometry is stamped than the depth frames (s; NaN when still or without odometry)."""
+        """How much later the odometry is stamped than the depth frames (s; NaN when still or without odometry).
+        A least-squares fit the page and the export both show: computed once, after ``series`` is set."""
         from rig.report.references import odometry_offset_s
 
         if self.series is None or not self.series.targets:
