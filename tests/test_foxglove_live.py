@@ -314,13 +314,19 @@ def test_replay_serves_the_recording_and_its_outputs_at_twice_real_time(
     check_schemas_as_recorded(rec, schemas | out_schemas)
     check_payloads(rec, events=False)
     # Every message is a recorded one with its recorded log_time, shifted by whole passes (--loop).
-    originals = {topic: {data: t for t, data in msgs} for topic, msgs in (in_file | out_file).items()}
+    # A payload recorded more than once (a live RoI box that did not change) has several log_times: such a
+    # message must match one of them, and only payloads recorded once tell which pass a message came in.
+    originals: dict[str, dict[bytes, list[int]]] = {}
+    for topic, msgs in (in_file | out_file).items():
+        for t, data in msgs:
+            originals.setdefault(topic, {}).setdefault(data, []).append(t)
     passes: dict[int, list[tuple[float, int, str]]] = {}
     for topic, got in rec.messages.items():
         for g in got:
-            original = originals[topic].get(g.payload)
-            assert original is not None and g.log_time >= original, topic
-            passes.setdefault(g.log_time - original, []).append((g.received, g.log_time, topic))
+            times = originals[topic].get(g.payload)
+            assert times is not None and any(g.log_time >= t for t in times), topic
+            if len(times) == 1:
+                passes.setdefault(g.log_time - times[0], []).append((g.received, g.log_time, topic))
     assert len(passes) <= 6, sorted(passes)
     biggest = max(passes.values(), key=len)
     arrival = [lt for _, lt, _ in sorted(biggest)]
