@@ -8,6 +8,7 @@ implementation by the import in the handler.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 from collections.abc import Callable
@@ -443,7 +444,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-def _run(args: argparse.Namespace, argv: list[str] | None) -> tuple[int, str | None]:
+def _run(args: argparse.Namespace, argv: list[str]) -> tuple[int, str | None]:
     """The command's exit code and, when it failed, the one line that says why (printed to stderr)."""
     try:
         return int(args.func(args) or 0), None
@@ -454,38 +455,33 @@ def _run(args: argparse.Namespace, argv: list[str] | None) -> tuple[int, str | N
     except Exception as exc:  # noqa: BLE001 - the one guard: a bug is one line and a log file, never a traceback
         from rig.crash_log import one_line, write_crash_log
 
-        log = write_crash_log(exc, sys.argv[1:] if argv is None else list(argv))
+        log = write_crash_log(exc, argv)
         where = f"; the traceback is in {log}" if log is not None else "; no folder was writable for the traceback"
         return 1, f"rig: internal error: {one_line(exc)}{where}"
 
 
 def main(argv: list[str] | None = None) -> int:
+    from rig import strict_json  # light: json and math only
+
+    words = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv)
     try:
         args = parser.parse_args(argv)
     except UsageError as exc:  # exit 2 as argparse would, and under --json still one JSON object
         sys.stderr.write(exc.usage + exc.message + "\n")
-        if "--json" in (sys.argv[1:] if argv is None else argv):
-            from rig import strict_json
-
+        if "--json" in words:
             strict_json.emit({"command": None, "exit_code": 2, "error": exc.message.split(": error: ", 1)[-1]})
         return 2
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    if not args.json:
-        code, line = _run(args, argv)
+    # With --json, stdout is exactly one JSON object whatever happens (the command's, else this one).
+    with strict_json.json_output() if args.json else contextlib.nullcontext() as out:
+        code, line = _run(args, words)
         if line:
             print(line, file=sys.stderr)
-        return code
-    from rig import strict_json
-
-    with strict_json.json_output() as out:  # stdout: exactly one JSON object, whatever happens
-        code, line = _run(args, argv)
-        if line:
-            print(line, file=sys.stderr)
-        if not out.emitted:
+        if out is not None and not out.emitted:
             strict_json.emit({"command": args.command, "exit_code": code,
                               "error": line.removeprefix("rig: ").removeprefix("error: ") if line else None})
     return code

@@ -17,7 +17,9 @@ def console(**kwargs: Any) -> Any:
     from rich.console import Console
 
     found = Console(**kwargs)
-    return found if found.is_terminal else Console(width=PIPED_WIDTH, **kwargs)
+    if not found.is_terminal and "width" not in kwargs:
+        found.width = PIPED_WIDTH
+    return found
 
 
 __all__ = ["console", "PIPED_WIDTH"]

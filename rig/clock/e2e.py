@@ -126,12 +126,14 @@ def run_end_to_end(duration_s: float, speed_m_s: float = 0.0, seed: int = 1, kee
         if interrupted:
             raise RigError(f"end-to-end sync bench interrupted ({interrupted})")
         resync_file(path, resynced)
+        # One truth table for both files: resync re-times only device-stamped topics and keeps every
+        # publish_time, so /sim/capture and its keys are the same in the resynced file.
         truth = read_capture_truth(path)
         if not truth:
             raise RigError(f"{path}: no {topics.SIM_CAPTURE} truth in the recording")
         return EndToEndResult(
             seconds=summary.seconds, online=log_time_errors(path, truth),
-            resynced=log_time_errors(resynced, read_capture_truth(resynced)), clocks=_clock_fits(path),
+            resynced=log_time_errors(resynced, truth), clocks=_clock_fits(path),
             recording={"messages": sum(summary.messages.values()), "dropped": sum(summary.dropped.values())},
         )
 

@@ -50,7 +50,6 @@ class TargetLive:
     last_stamp_ns: int = 0
     """log_time of the last frame in which the person was registered."""
     rate_bpm: float | None = None
-    rate_stamp_ns: int = 0
     signal_mm: float | None = None
     roi_points: int = 0
     roi_points_now: int = 0
@@ -78,7 +77,6 @@ class LiveLidar:
         self.targets: dict[int, TargetLive] = {}
         self.frames = 0
         """Frames analysed."""
-        self.frames_without_person = 0
         self.last_stamp_ns: int | None = None
         """log_time of the last analysed frame."""
         self.errors = 0
@@ -149,8 +147,6 @@ class LiveLidar:
             self.last_stamp_ns = frame.stamp_ns
         t_now = (frame.stamp_ns - analyzer.first_stamp) * 1e-9
         updated = [track for track in analyzer.tracks.values() if track.t_s and abs(track.t_s[-1] - t_now) < 1e-9]
-        if not parts:
-            self.frames_without_person += 1
         clouds = _part_clouds(parts, frame, self.config.max_points)
         for track in updated:
             self._publish(track, frame, t_now, clouds)
@@ -191,7 +187,7 @@ class LiveLidar:
                 live._last_rate_t_s = t_now
                 bpm = respiration.best_rate_bpm(filtered, cfg.grid_hz, self.pipeline.rate.band_hz)
                 if np.isfinite(bpm):
-                    live.rate_bpm, live.rate_stamp_ns = float(bpm), stamp
+                    live.rate_bpm = float(bpm)
                     live.rates.append((stamp, float(bpm)))
                     self.sink.json(topics.live_target(n, "rate"), stamp,
                                    {"rate_bpm": round(float(bpm), 3), "window_s": round(span_s, 3)}, schemas.LIVE_RATE)

@@ -71,7 +71,7 @@ class Periodic(threading.Thread):
             k += 1
 
 
-def run_replay(minutes: float, path: Path) -> RecordSummary:
+def run_replay(duration_s: float, path: Path) -> RecordSummary:
     """The recorder fed at the rig's real rates from pre-rendered data."""
     from drivers.l515.driver import L515Config, L515DepthFrame, StreamState, StreamStats
     from drivers.robot_base.driver import TelemetrySample
@@ -91,7 +91,7 @@ def run_replay(minutes: float, path: Path) -> RecordSummary:
 
     x4_driver = _Driver()
     x4_driver.stats = DriverStats()  # type: ignore[assignment]
-    recorder = Recorder(path, RecorderConfig(), expected_duration_s=minutes * 60)
+    recorder = Recorder(path, RecorderConfig(), expected_duration_s=duration_s)
     recorder.start()
     l515 = L515Source(recorder, _Driver())
     radar = X4M05Source(recorder, x4_driver, UwbRecordConfig())
@@ -133,25 +133,25 @@ def run_replay(minutes: float, path: Path) -> RecordSummary:
                Periodic("bench-robot", 20.0, robot_tick, stop)]
     for t in threads:
         t.start()
-    stop.wait(minutes * 60.0)
+    stop.wait(duration_s)
     stop.set()
     for t in threads:
         t.join()
     return recorder.close({"bench": "replay"})
 
 
-def run_sim(minutes: float, path: Path) -> RecordSummary:
+def run_sim(duration_s: float, path: Path) -> RecordSummary:
     from rig.record.free_running import FreeRunning, record_free_running
     from rig.sim_device_set import SimulatedDeviceSet
 
-    return record_free_running(SimulatedDeviceSet(), FreeRunning(output=path, duration_s=minutes * 60.0))[0]
+    return record_free_running(SimulatedDeviceSet(), FreeRunning(output=path, duration_s=duration_s))[0]
 
 
 def bench_record(args: argparse.Namespace) -> int:
     folder = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="rig-bench-record-"))
     path = folder / f"bench-record-{args.source}.mcap"
     cpu0, wall0 = time.process_time(), time.monotonic()
-    summary = run_replay(args.duration / 60, path) if args.source == "replay" else run_sim(args.duration / 60, path)
+    summary = run_replay(args.duration, path) if args.source == "replay" else run_sim(args.duration, path)
     cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
     report = {
         "source": args.source, "seconds": round(summary.seconds, 3), "messages": summary.messages,

@@ -319,9 +319,6 @@ class Recorder:
         """Offer every message written from now on to ``tap`` (see :class:`RecordTap`)."""
         self._taps = (*self._taps, tap)
 
-    def remove_tap(self, tap: RecordTap) -> None:
-        self._taps = tuple(t for t in self._taps if t is not tap)
-
     def _offer(self, message: TapMessage) -> None:
         """On the writer thread: a failing tap is counted and logged, never allowed to stop the recording."""
         for tap in self._taps:

@@ -146,12 +146,14 @@ class _ThreadedSource:
         self.tap_errors = 0
 
     def _to_tap(self, item: Any) -> None:
-        """A failing tap is counted and logged, never allowed to stop the reader."""
+        """A failing tap is counted and logged once (as the recorder's taps are), never allowed to stop the reader:
+        a tap failing on every frame would otherwise log a traceback 30 times a second from the reader thread."""
         try:
             self.tap(item)  # type: ignore[misc]
         except Exception:  # noqa: BLE001 - the recording goes on whatever the live analysis does
             self.tap_errors += 1
-            log.exception("%s: live tap failed", self.name)
+            if self.tap_errors == 1:
+                log.exception("%s: live tap failed (counted; further failures not logged)", self.name)
 
     def _spawn(self, target: Callable[[], None], name: str) -> None:
         thread = threading.Thread(target=self._guard(target), name=name, daemon=True)
