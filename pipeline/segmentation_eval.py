@@ -1,18 +1,24 @@
 """Table I of the paper (III.E): is depth enhancement (CLAHE) necessary for person segmentation?
 
-The depth-based person mask — the pipeline's own: model on raw or
-CLAHE-enhanced depth, thresholded, split into 3-D instances — is compared
-with a reference mask of the same person:
+A depth-based person mask, from raw or CLAHE-enhanced depth, is compared with
+a reference mask of the same person, at two stages (:data:`STAGES`):
+
+* *model*: the network's own mask, its probability thresholded — what the paper's Table I compares;
+* *final*: the rig's mask, that mask split into 3-D instances and completed over the depth surface.
+  The split drops leaks and false detections and the completion fills missed parts, which can
+  hide a difference between raw and CLAHE input that the network's own output shows.
+
+Both are one frame's (no temporal averaging). The metrics:
 
 * *Details Lost*: reference pixels missing from the depth-based mask, as % of the reference;
 * *Environment*: depth-mask pixels outside the reference (room, furniture), as % of the reference.
 
 The paper's reference is the RGB model's mask of the aligned colour image;
 with the simulator the exact truth (its instance labels) is available too.
-Only the instance that overlaps the reference person best is scored, so that
-a mask leaking onto a chair or desk counts as environment, while a separate
-false detection elsewhere (which tracking would treat as another target) does
-not. *Rel. error < 5 %* asks whether the respiration rate from the whole
+At the final stage only the instance that overlaps the reference person best
+is scored, so that a mask leaking onto a chair or desk counts as environment,
+while a separate false detection elsewhere (which tracking would treat as
+another target) does not; at the model stage the whole thresholded mask is. *Rel. error < 5 %* asks whether the respiration rate from the whole
 pipeline, with raw or CLAHE masks, stays within 5 % of the truth.
 """
 
@@ -37,6 +43,14 @@ VARIANTS: dict[str, bool] = {"raw": False, "clahe": True}
 """Table I's two columns per metric: the paper's "Origin" (raw depth) and "Enhanced" (CLAHE), → use_clahe."""
 
 REL_ERR_LIMIT_PCT = 5.0
+
+STAGES: dict[str, str] = {
+    "model": "the model's own mask: its probability >= threshold on one frame; no instance split, no completion, "
+             "no temporal averaging (what the paper's Table I compares)",
+    "final": "the rig's final mask: that mask split into 3-D instances and completed by depth, the instance "
+             "overlapping the reference best (one frame, no temporal averaging)",
+}
+"""The two mask stages Table I is reported at; ``final`` is the one the rig tracks (and trials store)."""
 
 _BOTH_PASS, _ONLY_CLAHE_PASSES = {"raw": True, "clahe": True}, {"raw": False, "clahe": True}
 PAPER_TABLE_I: list[dict[str, Any]] = [
@@ -173,17 +187,40 @@ def depth_masks(depth_m: np.ndarray, segmenter, config: SegmentationConfig,
     return out
 
 
-def score_variants(masks: dict[str, DepthMask], reference: np.ndarray, valid: np.ndarray) -> dict[str, dict[str, float]]:
-    """Table I metrics of each variant's best-overlapping instance (and, for diagnosis, of its model mask)."""
+def score_variants(masks: dict[str, DepthMask], reference: np.ndarray, valid: np.ndarray) -> dict[str, dict[str, Any]]:
+    """Table I metrics of each variant at both stages.
+
+    Per variant: the final stage's (its best-overlapping instance) at the top level, where trials'
+    stored scores read them, and the model stage's (its whole thresholded mask) under ``model``.
+    """
     scores = {}
     for variant, dm in masks.items():
         instance = _best_overlap(dm.instances, reference)
         instance = np.zeros(reference.shape, bool) if instance is None else instance & valid
         model = dm.model_mask & valid
         scores[variant] = {**mask_scores(instance, reference), "pixels": int(np.count_nonzero(instance)),
-                           "model_details_lost_pct": details_lost_pct(model, reference),
-                           "model_environment_pct": environment_pct(model, reference)}
+                           "model": {**mask_scores(model, reference), "pixels": int(np.count_nonzero(model))}}
     return scores
+
+
+def stage_rows(rows: list[dict], stage: str) -> list[dict]:
+    """Per-frame rows of :func:`evaluate_masks` with each variant's metrics taken from ``stage`` (for :func:`table_one`)."""
+    if stage not in STAGES:
+        raise RigError(f"stage: expected one of {', '.join(STAGES)}, got {stage!r}")
+    if stage == "final":
+        return rows
+    out = []
+    for i, row in enumerate(rows):
+        try:
+            out.append({**row, **{v: row[v]["model"] for v in VARIANTS}})
+        except (KeyError, TypeError):
+            raise RigError(f"rows[{i}]: no model-stage scores ('<variant>.model')") from None
+    return out
+
+
+def stage_tables(rows: list[dict]) -> dict[str, list[dict]]:
+    """Table I of per-frame rows at each stage: ``{"model": [...], "final": [...]}``."""
+    return {stage: table_one(stage_rows(rows, stage)) for stage in STAGES}
 
 
 def _check_depth(depth_m: np.ndarray) -> None:
@@ -194,7 +231,7 @@ def _check_depth(depth_m: np.ndarray) -> None:
 
 def evaluate_masks(depth_m: np.ndarray, color_rgb: np.ndarray | None, segmenter, truth_mask: np.ndarray | None = None,
                    config: MaskEvalConfig = MaskEvalConfig(), *, intrinsics: np.ndarray | None = None) -> dict[str, Any]:
-    """Details Lost and Environment of raw-depth and CLAHE masks of one frame.
+    """Details Lost and Environment of raw-depth and CLAHE masks of one frame, at both stages (:func:`score_variants`).
 
     Reference: the model's mask of ``color_rgb`` (aligned to depth) when given,
     else ``truth_mask`` (bool, or instance labels). ``intrinsics`` enables the
@@ -445,8 +482,10 @@ def bench_segtable(args: argparse.Namespace) -> int:
     report = {
         "sensor": "l515 (simulated)",
         "speed_m_s": args.speed,
-        "reference_truth": table_one([r for res in results for r in res["truth_rows"]]),
-        "reference_color": table_one([r for res in results for r in res["color_rows"]]) if not args.no_color else None,
+        "stages": STAGES,
+        "reference_truth": {"tables": stage_tables([r for res in results for r in res["truth_rows"]])},
+        "reference_color": ({"tables": stage_tables([r for res in results for r in res["color_rows"]])}
+                            if not args.no_color else None),
         "paper": PAPER_TABLE_I,
         "color_reference_missing_frames": sum(res["color_reference_missing"] for res in results),
         "trials": [{"case": res["case"], "rate": res["rate"]} for res in results],
@@ -481,14 +520,19 @@ def _print_report(report: dict) -> None:
     from rig import terminal
 
     console = terminal.console()
-    console.print(_rich_table("Table I — simulated L515, reference = simulator truth "
-                              "(Rel. error: verdict and median %)", report["reference_truth"], with_rate=True))
+    titles = {"model": "model's own masks (thresholded network output, no split/completion — as in the paper)",
+              "final": "rig's final masks (instance split + depth completion)"}
+    for stage, title in titles.items():
+        console.print(_rich_table(f"Table I — {title}; simulated L515, reference = simulator truth "
+                                  "(Rel. error: whole pipeline, verdict and median %)",
+                                  report["reference_truth"]["tables"][stage], with_rate=True))
     if report["reference_color"] is not None:
         console.print(f"colour reference: {report['color_reference_missing_frames']} frame(s) without a person "
                       "in the model's mask of the colour image, left out")
-        console.print(_rich_table("Table I — reference = model mask of the simulated aligned colour image "
-                                  "(a synthetic depth/person encoding, not a photograph)",
-                                  report["reference_color"], with_rate=False))
+        for stage, title in titles.items():
+            console.print(_rich_table(f"Table I — {title}; reference = model mask of the simulated aligned colour "
+                                      "image (a synthetic depth/person encoding, not a photograph)",
+                                      report["reference_color"]["tables"][stage], with_rate=False))
     console.print(_rich_table("Table I as published (iPhone 13 Pro Max)", report["paper"], with_rate=True))
     for trial in report["trials"]:
         rate = trial["rate"]
@@ -496,5 +540,5 @@ def _print_report(report: dict) -> None:
             console.print(f"d={trial['case']['distance_m']:g} m seed {trial['case']['seed']}: {rate['failures']}")
 
 
-__all__ = ["MaskEvalConfig", "evaluate_masks", "table_one", "format_table_one", "rate_with_masks", "details_lost_pct",
+__all__ = ["MaskEvalConfig", "STAGES", "evaluate_masks", "stage_rows", "stage_tables", "table_one", "format_table_one", "rate_with_masks", "details_lost_pct",
            "environment_pct", "add_arguments", "bench_segtable", "PAPER_TABLE_I"]

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from pipeline.segmentation_eval import (DepthMask, MaskEvalConfig, details_lost_pct, environment_pct, evaluate_masks,
-                                        format_table_one, rate_with_masks, score_variants, table_one)
+from pipeline.segmentation_eval import (STAGES, DepthMask, MaskEvalConfig, details_lost_pct, environment_pct,
+                                        evaluate_masks, format_table_one, mask_scores, rate_with_masks, score_variants,
+                                        stage_rows, stage_tables, table_one)
 from rig.errors import RigError
 
 
@@ -58,7 +61,8 @@ def test_leak_onto_furniture_is_environment_but_a_separate_detection_is_not():
     scores = score_variants(masks, person, np.ones(shape, bool))
     assert scores["raw"]["environment_pct"] == pytest.approx(50.0)
     assert scores["raw"]["details_lost_pct"] == 0.0
-    assert scores["raw"]["model_environment_pct"] == pytest.approx(150.0)  # before the instance split
+    assert scores["raw"]["model"]["environment_pct"] == pytest.approx(150.0)  # before the instance split
+    assert scores["raw"]["model"]["details_lost_pct"] == 0.0 and scores["raw"]["model"]["pixels"] == 500
     assert scores["clahe"]["details_lost_pct"] == pytest.approx(25.0)
     assert scores["clahe"]["environment_pct"] == 0.0
 
@@ -146,6 +150,35 @@ def test_rendered_2m_frame_with_colour_uses_the_colour_reference(segmenter, fram
     assert 0 < result["reference_pixels"] != np.count_nonzero((labels > 0) & (depth > 0))
 
 
+@pytest.fixture(scope="module")
+def frame_4m():
+    from drivers.sim.scene import scene_for_trial
+    from drivers.sim.sensors import L515
+
+    rendered = scene_for_trial(4.0, 0.2, 1, seed=40).render(L515, 0.0)
+    return rendered.depth_m, rendered.instances, L515.intrinsics
+
+
+def test_model_stage_is_the_thresholded_probability_without_split(segmenter, frame_4m):
+    """The paper's Table I scores the network's own mask: person_mask of the probability, nothing after it."""
+    from pipeline.segmentation import SegmentationConfig, person_mask, segment_probability
+
+    depth, labels, intrinsics = frame_4m
+    result = evaluate_masks(depth, None, segmenter, labels, intrinsics=intrinsics)
+    valid = depth > 0
+    reference = (labels > 0) & valid
+    for variant, use_clahe in (("raw", False), ("clahe", True)):
+        cfg = replace(SegmentationConfig(), use_clahe=use_clahe)
+        model = person_mask(segment_probability(depth, segmenter, cfg), depth, cfg) & valid
+        expected = mask_scores(model, reference)
+        got = result[variant]["model"]
+        assert got["pixels"] == np.count_nonzero(model)
+        assert got["details_lost_pct"] == pytest.approx(expected["details_lost_pct"])
+        assert got["environment_pct"] == pytest.approx(expected["environment_pct"])
+    # On this far frame the split and completion change the raw mask: the stages are not the same numbers.
+    assert result["raw"]["model"]["pixels"] != result["raw"]["pixels"]
+
+
 # ---------------------------------------------------------------- Table I ---
 
 
@@ -189,6 +222,41 @@ def test_table_one_rejects_incomplete_rows():
                                          "clahe": {"details_lost_pct": 1}}])
     with pytest.raises(RigError, match=r"rows\[0\]: missing 'distance_m'"):
         table_one([{"raw": {}}])
+
+
+def test_stage_rows_pick_each_stage_and_reject_rows_without_it():
+    row = {"distance_m": 4, "raw": {"details_lost_pct": 50.0, "environment_pct": 0.0,
+                                    "model": {"details_lost_pct": 20.0, "environment_pct": 60.0}},
+           "clahe": {"details_lost_pct": 40.0, "environment_pct": 1.0,
+                     "model": {"details_lost_pct": 10.0, "environment_pct": 30.0}}}
+    tables = stage_tables([row])
+    assert set(tables) == set(STAGES) == {"model", "final"}
+    assert tables["model"][0]["raw"] == {"details_lost_pct": 20.0, "environment_pct": 60.0}
+    assert tables["final"][0]["raw"] == {"details_lost_pct": 50.0, "environment_pct": 0.0}
+    with pytest.raises(RigError, match=r"rows\[0\]: no model-stage scores"):
+        stage_rows([_row(1, 1, 1, 1, 1)], "model")
+    with pytest.raises(RigError, match="stage: expected one of model, final"):
+        stage_rows([row], "instances")
+
+
+def _no_constants(name: str):
+    raise AssertionError(f"non-strict JSON constant {name}")
+
+
+def test_bench_json_has_model_and_final_tables_per_reference(capsys):
+    from rig.cli import main
+
+    assert main(["bench", "segtable", "--json", "--distances", "4", "--seeds", "1", "--frames", "1",
+                 "--rate-trial-s", "0", "--jobs", "1"]) == 0
+    report = json.loads(capsys.readouterr().out, parse_constant=_no_constants)
+    assert set(report["stages"]) == {"model", "final"} and report["stages"]["model"] != report["stages"]["final"]
+    for reference in ("reference_truth", "reference_color"):
+        assert set(report[reference]["tables"]) == {"model", "final"}
+    truth = report["reference_truth"]["tables"]
+    for stage in ("model", "final"):
+        assert [(r["distance_m"], r["n"]) for r in truth[stage]] == [(4.0, 1)]
+        assert truth[stage][0]["rel_err_below_5pct"] == {"raw": None, "clahe": None}  # no rate trial asked for
+    assert truth["model"] != truth["final"]
 
 
 # -------------------------------------------------------------- bad input ---
