@@ -24,7 +24,8 @@ _TABLE: dict[str, tuple[str, str, str, str]] = {
     "sync": ("clock synchronisation error against the simulators' true clocks", "rig.clock.bench",
              "add_bench_sync_arguments", "bench_sync"),
     "l515": ("L515 software-device streaming rate and latency", "drivers.l515.bench", "add_arguments", "bench_l515"),
-    "segtable": ("paper Table I: Details Lost / Environment of raw vs CLAHE masks, Rel. error < 5 %, per distance",
+    "segtable": ("paper Table I: Details Lost / Environment of raw vs CLAHE masks (the model's own and the rig's "
+                 "final), Rel. error < 5 %, per distance",
                  "pipeline.segmentation_eval", "add_arguments", "bench_segtable"),
     "record": ("recorder throughput: every stream of a trial into one MCAP, drops per topic", "rig.record.bench",
                "add_arguments", "bench_record"),
