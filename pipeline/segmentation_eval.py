@@ -18,8 +18,9 @@ with the simulator the exact truth (its instance labels) is available too.
 At the final stage only the instance that overlaps the reference person best
 is scored, so that a mask leaking onto a chair or desk counts as environment,
 while a separate false detection elsewhere (which tracking would treat as
-another target) does not; at the model stage the whole thresholded mask is. *Rel. error < 5 %* asks whether the respiration rate from the whole
-pipeline, with raw or CLAHE masks, stays within 5 % of the truth.
+another target) does not; at the model stage the whole thresholded mask is.
+*Rel. error < 5 %* asks whether the respiration rate from the whole pipeline,
+with raw or CLAHE input, stays within 5 % of the truth (the same trials for both stages).
 """
 
 from __future__ import annotations
@@ -204,7 +205,7 @@ def score_variants(masks: dict[str, DepthMask], reference: np.ndarray, valid: np
 
 
 def stage_rows(rows: list[dict], stage: str) -> list[dict]:
-    """Per-frame rows of :func:`evaluate_masks` with each variant's metrics taken from ``stage`` (for :func:`table_one`)."""
+    """Per-frame rows of :func:`evaluate_masks` with each variant's metrics from ``stage``, for :func:`table_one`."""
     if stage not in STAGES:
         raise RigError(f"stage: expected one of {', '.join(STAGES)}, got {stage!r}")
     if stage == "final":
@@ -540,5 +541,5 @@ def _print_report(report: dict) -> None:
             console.print(f"d={trial['case']['distance_m']:g} m seed {trial['case']['seed']}: {rate['failures']}")
 
 
-__all__ = ["MaskEvalConfig", "STAGES", "evaluate_masks", "stage_rows", "stage_tables", "table_one", "format_table_one", "rate_with_masks", "details_lost_pct",
-           "environment_pct", "add_arguments", "bench_segtable", "PAPER_TABLE_I"]
+__all__ = ["MaskEvalConfig", "STAGES", "evaluate_masks", "stage_rows", "stage_tables", "table_one", "format_table_one",
+           "rate_with_masks", "details_lost_pct", "environment_pct", "add_arguments", "bench_segtable", "PAPER_TABLE_I"]
