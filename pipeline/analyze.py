@@ -23,10 +23,12 @@ import numpy as np
 
 from pipeline import baselines, respiration
 from pipeline.micp import ICPConfig, PairResult, ReferenceCloud, constant_velocity_init, register_pair, roi_weights
+from pipeline.person_shape import ShapeConfig, judge
 from pipeline.pointcloud import CloudConfig, person_cloud
 from pipeline.roi import RoiSpec, select_roi
-from pipeline.segmentation import (InstanceTracker, PersonInstance, SegmentationConfig, mask_box, mask_iou,
-                                   person_mask, segment_probability, split_instances)
+from pipeline.segmentation import (SegmentationConfig, mask_box, mask_iou, person_mask, segment_probability,
+                                   split_instances)
+from pipeline.tracking import InstanceTracker, PersonInstance
 from rig.errors import RigError
 from rig.format import topics
 from rig.recording import DepthFrame
@@ -72,6 +74,10 @@ class PipelineConfig:
     times: the first sighting's mask is often incomplete."""
     min_track_share: float = 0.3
     """A target must be seen in this share of the frames to be reported (drops segmentation flukes)."""
+    shape: ShapeConfig = ShapeConfig()
+    """The head-and-shoulders check that keeps plants and coats from becoming targets."""
+    recheck_frames: int = 30
+    """A candidate that failed the shape check is checked again after this many of its frames."""
     baselines: bool = True
 
 
@@ -129,6 +135,9 @@ class TargetResult:
     micp_abs: respiration.RespirationEstimate
     icp_only: respiration.RespirationEstimate | None
     direct: respiration.RespirationEstimate | None
+    tracked_share: float = 0.0
+    """Share of the trial's analysed frames in which this person was registered (the rest: away, lost,
+    not segmented)."""
 
     @property
     def respiration_rate_bpm(self) -> float:
@@ -148,6 +157,7 @@ class TargetResult:
             "icp_only_rate_bpm": rate(self.icp_only),
             "direct_roi_rate_bpm": rate(self.direct),
             "frames": self.frames,
+            "tracked_share": round(self.tracked_share, 4),
             "reseeds": self.reseeds,
             "failed_frames": self.failed_frames,
             "roi_points": self.roi_points,
@@ -170,6 +180,8 @@ class AnalysisResult:
     start_ns: int | None = None
     """The first frame's stamp (its ``log_time``): every ``t_s`` of the result counts from here, so
     outputs go back onto the recording's timeline as ``start_ns + t_s``. None when no frame was seen."""
+    rejected: list[dict[str, Any]] = field(default_factory=list)
+    """Candidates the model found that are not people (a plant, a coat): track, box, reason."""
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -179,6 +191,7 @@ class AnalysisResult:
             "targets": [t.summary() for t in self.targets],
             "frames_without_person": self.frames_without_person,
             "stage_ms": {k: round(v, 3) for k, v in self.stage_ms.items()},
+            "rejected": self.rejected,
             "warnings": self.warnings,
         }
 
@@ -256,6 +269,8 @@ class Analyzer:
         self.model_runs = 0
         """Frames the segmentation model ran on (the others reused its probability)."""
         self._seen: dict[int, int] = {}
+        self._rejected: dict[int, dict[str, Any]] = {}
+        """Track id → why it is not a person, and the count of its sightings when that was judged."""
 
     # -- stage 1: who is where ----------------------------------------------------------------
     def segment(self, frame: DepthFrame) -> list[np.ndarray]:
@@ -339,6 +354,13 @@ class Analyzer:
         points, pixels = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.reference_cloud)
         if len(points) < 200:
             return None
+        verdict = judge(points, top_visible=inst.bbox_px[1] > 2, config=self.config.shape)
+        if not verdict.person:
+            self._rejected[inst.track_id] = {"track_id": inst.track_id, "bbox_px": list(inst.bbox_px),
+                                             "frame": frame.index, "reason": verdict.reason,
+                                             "seen": self._seen[inst.track_id]}
+            return None
+        self._rejected.pop(inst.track_id, None)
         try:
             roi = select_roi(points, pixels, self.config.roi, frame.depth_m.shape)
         except RigError as exc:
@@ -399,7 +421,7 @@ class Analyzer:
         self.frames += 1
         t_s = (frame.stamp_ns - self.first_stamp) * 1e-9
         started = self.timer.start()
-        instances = self.tracker.update(parts, frame.depth_m)
+        instances = self.tracker.update(parts, frame.depth_m, frame.intrinsics)
         self.timer.add("track", started)
         if not instances:
             self.frames_without_person += 1
@@ -408,6 +430,9 @@ class Analyzer:
             track = self.tracks.get(inst.track_id)
             self._seen[inst.track_id] = self._seen.get(inst.track_id, 0) + 1
             if track is None and self._seen[inst.track_id] < self.config.reference_after_frames:
+                continue
+            judged = self._rejected.get(inst.track_id)
+            if track is None and judged is not None and self._seen[inst.track_id] - judged["seen"] < self.config.recheck_frames:
                 continue
             if track is None:
                 started = self.timer.start()
@@ -463,13 +488,20 @@ class Analyzer:
         results = [self._finish(tr) for tr in sorted(keep, key=lambda tr: tr.first_bbox[0])]
         for i, r in enumerate(results):
             r.id = i
+            r.tracked_share = r.frames / max(self.frames, 1)
+        rejected = [{k: v for k, v in r.items() if k != "seen"} for tid, r in sorted(self._rejected.items())
+                    if tid not in self.tracks and self._seen.get(tid, 0) >= max(10, self.config.min_track_share * self.frames)]
         stage_ms = {k: v * 1e3 / max(self.frames, 1) for k, v in self.timer.total.items()}
         warnings = list(self.warnings)
         if self.frames_without_person:
             warnings.append(f"{self.frames_without_person} of {self.frames} frames had no person and were skipped")
+        for r in rejected:
+            warnings.append(f"not a person, not reported: the candidate at {tuple(r['bbox_px'])} (frame {r['frame']}): "
+                            f"{r['reason']}")
         stage_cpu_ms = {k: v * 1e3 / max(self.frames, 1) for k, v in self.timer.cpu.items()}
         return AnalysisResult(self.frames, duration, results, self.frames_without_person, stage_ms, warnings,
-                              start_ns=self.first_stamp, stage_cpu_ms=stage_cpu_ms, model_frames=self.model_runs)
+                              start_ns=self.first_stamp, stage_cpu_ms=stage_cpu_ms, model_frames=self.model_runs,
+                              rejected=rejected)
 
 
 def analyze_frames(frames: Iterable[DepthFrame], config: PipelineConfig = PipelineConfig(), segmenter: Any = None,

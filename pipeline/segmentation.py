@@ -4,16 +4,16 @@ Stage 1 of the pipeline: CLAHE-enhanced depth → RGB person-segmentation model
 → a binary person mask → one mask per person. The model sees people but not
 who is who; people are separated by connected components that may not cross
 depth edges (two people side by side at different depths, or touching in the
-image, come apart in 3-D) and tracked from frame to frame by overlap.
+image, come apart in 3-D), and the pieces of one person are merged back into
+them. :mod:`pipeline.tracking` keeps who is who from frame to frame.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from pipeline.depth_image import EnhanceConfig, enhanced_depth, to_model_input
 
@@ -45,6 +45,8 @@ class SegmentationConfig:
     Up finds a missed head, sideways the arms; down stays small so the floor at the feet is not taken."""
     min_share_of_largest: float = 0.2
     """Components smaller than this share of the largest person are fragments (a chair, an arm)."""
+    fragment_depth_m: float = 0.4
+    """A part across a larger part's columns and this close to its depth is a fragment of it (merged)."""
     model_interval_s: float = 0.0
     """The model runs on a frame when its last run is at least this old; frames in between reuse its
     (averaged) probability and are split on their own depth (0, the default: every frame; 0.09: every
@@ -55,16 +57,6 @@ class SegmentationConfig:
     previous frame's by less than this, or the number of people changed. Consecutive masks of a person
     overlap by 0.75–0.9 even with the model on every frame (the completion over the chair and floor
     varies with the depth noise), so the threshold sits below that."""
-
-
-@dataclass
-class PersonInstance:
-    track_id: int
-    mask: np.ndarray
-    """bool (H, W)."""
-    bbox_px: tuple[int, int, int, int]
-    """(u0, v0, u1, v1) inclusive."""
-    median_depth_m: float
 
 
 def model_input(depth_m: np.ndarray, config: SegmentationConfig) -> np.ndarray:
@@ -194,6 +186,7 @@ def split_instances(mask: np.ndarray, depth_m: np.ndarray, config: SegmentationC
     valid = depth > 0
     crop_probability = None if probability is None else probability[window]
     parts: list[np.ndarray] = []
+    medians: list[float] = []
     largest = 0
     for label in order:
         area = stats[label, cv2.CC_STAT_AREA]
@@ -220,9 +213,39 @@ def split_instances(mask: np.ndarray, depth_m: np.ndarray, config: SegmentationC
             if not (config.width_m[0] <= w_m <= config.width_m[1] and config.height_m[0] <= h_m <= config.height_m[1]):
                 continue
         parts.append(full)
+        medians.append(median)
         if len(parts) == 1:
             largest = int(np.count_nonzero(full[grown[0]:grown[1] + 1, grown[2]:grown[3] + 1]))
-    return parts
+    return merge_fragments(parts, medians, config)
+
+
+def merge_fragments(parts: list[np.ndarray], medians: list[float], config: SegmentationConfig) -> list[np.ndarray]:
+    """Parts (largest first) with every fragment of a person merged into that person.
+
+    A depth edge across a person (an arm in front of the body, a hand on the lap, a sideways slide that
+    the edge cut follows) leaves a piece large enough to pass as a person, often grown by the completion
+    back over the same body. A part whose box centre lies across the columns of a larger part, at that
+    part's depth (within ``fragment_depth_m``), is part of it: two people side by side never overlap so,
+    and one seated behind another is deeper.
+    """
+    if len(parts) < 2:
+        return parts
+    boxes = [mask_box(p) for p in parts]
+    owner = list(range(len(parts)))
+    for j in range(1, len(parts)):
+        u_centre = (boxes[j][0] + boxes[j][2]) / 2
+        for i in range(j):
+            if owner[i] != i:
+                continue
+            u0, _, u1, _ = boxes[i]
+            if u0 <= u_centre <= u1 and abs(medians[j] - medians[i]) < config.fragment_depth_m:
+                owner[j] = i
+                break
+    people = {i: parts[i] for i in range(len(parts)) if owner[i] == i}
+    for j, i in enumerate(owner):
+        if i != j:
+            people[i] = people[i] | parts[j]
+    return list(people.values())
 
 
 def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
@@ -243,47 +266,3 @@ def mask_iou(a: np.ndarray, b: np.ndarray, box_a: tuple[int, int, int, int] | No
             slice(min(box_a[0], box_b[0]), max(box_a[2], box_b[2]) + 1))
     a, b = a[hull], b[hull]
     return np.count_nonzero(a & b) / max(np.count_nonzero(a | b), 1)
-
-
-@dataclass
-class InstanceTracker:
-    """Keeps person identities across frames by mask overlap (Hungarian assignment).
-
-    A person the camera loses for a few frames (a dropout, a segmentation miss)
-    keeps their id if they reappear where they were; new people get new ids.
-    Overlaps are counted in the masks' boxes (the same numbers as over the whole frame, a fraction of
-    the work: about 1.2 → 0.2 ms a frame for one person).
-    """
-
-    min_iou: float = 0.2
-    max_missing: int = 15
-    _last: dict[int, tuple[np.ndarray, tuple[int, int, int, int]]] = field(default_factory=dict)
-    _missing: dict[int, int] = field(default_factory=dict)
-    _next_id: int = 0
-
-    def update(self, parts: list[np.ndarray], depth_m: np.ndarray) -> list[PersonInstance]:
-        ids = list(self._last)
-        boxes = [mask_box(p) for p in parts]
-        assigned: dict[int, int] = {}
-        if ids and parts:
-            cost = np.array([[1.0 - mask_iou(self._last[i][0], p, self._last[i][1], box) for p, box in zip(parts, boxes)]
-                             for i in ids])
-            rows, cols = linear_sum_assignment(cost)
-            for r, c in zip(rows, cols):
-                if 1.0 - cost[r, c] >= self.min_iou:
-                    assigned[c] = ids[r]
-        out = []
-        for c, (part, box) in enumerate(zip(parts, boxes)):
-            if c not in assigned:
-                assigned[c] = self._next_id
-                self._next_id += 1
-            tid = assigned[c]
-            self._last[tid], self._missing[tid] = (part, box), 0
-            inside = (slice(box[1], box[3] + 1), slice(box[0], box[2] + 1))
-            out.append(PersonInstance(tid, part, box, float(np.median(depth_m[inside][part[inside]]))))
-        for tid in ids:
-            if tid not in assigned.values():
-                self._missing[tid] += 1
-                if self._missing[tid] > self.max_missing:
-                    del self._last[tid], self._missing[tid]
-        return sorted(out, key=lambda inst: inst.track_id)

@@ -60,11 +60,39 @@ class Disturbance:
         return out
 
 
-def _base_pose(z_m: float, yaw_rad: float = 0.0) -> np.ndarray:
+def _base_pose(z_m: float, yaw_rad: float = 0.0, x_m: float = 0.0) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, :3] = _rotation_xy(0.0, yaw_rad)
+    pose[0, 3] = x_m
     pose[2, 3] = z_m
     return pose
+
+
+def _triangle_wave(t: float, speed_m_s: float, span_m: float) -> float:
+    """Position going 0 → span → 0 … at a constant speed (a slow drift that reverses at the ends)."""
+    if speed_m_s <= 0 or span_m <= 0:
+        return 0.0
+    phase = (t * speed_m_s) % (2 * span_m)
+    return phase if phase <= span_m else 2 * span_m - phase
+
+
+@dataclass(frozen=True)
+class Wander:
+    """What an imperfectly aligned base (or a hand) adds to the motion along the axis: a slow sideways drift
+    and a yaw oscillation. Sideways drift slides the people across the image, which the paper's set-up
+    never does; yaw turns the optical axis away from the people's normal."""
+
+    lateral_m_s: float = 0.0
+    lateral_span_m: float = 0.3
+    yaw_deg: float = 0.0
+    """Amplitude of the base's yaw oscillation."""
+    yaw_period_s: float = 20.0
+
+    def offset(self, t: float) -> tuple[float, float]:
+        """Sideways position (m, world x, from 0 at t = 0 out to the span and back) and yaw (rad) at ``t``."""
+        x = _triangle_wave(max(t, 0.0), self.lateral_m_s, self.lateral_span_m)
+        yaw = np.deg2rad(self.yaw_deg) * np.sin(2 * np.pi * t / self.yaw_period_s) if self.yaw_deg else 0.0
+        return float(x), float(yaw)
 
 
 @dataclass(frozen=True)
@@ -81,6 +109,8 @@ class BackAndForth:
     span_m: float = 0.5
     accel_m_s2: float = 0.5
     disturbance: Disturbance = Disturbance()
+    wander: Wander = Wander()
+    """Sideways drift and yaw on top of the axial motion (none by default: the paper's set-up)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.speed_m_s <= 0.5:
@@ -114,7 +144,8 @@ class BackAndForth:
 
     def pose(self, t: float) -> np.ndarray:
         z, vel = self.position(t)
-        return self.disturbance.apply(t, _base_pose(z), vel)
+        x, yaw = self.wander.offset(t)
+        return self.disturbance.apply(t, _base_pose(z, yaw, x), max(abs(vel), self.wander.lateral_m_s))
 
 
 class CommandedBase:

@@ -13,7 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from scipy.spatial.transform import Rotation
+
 from drivers.sim import meshes
+from drivers.sim.body_motion import BodyMotion
 from drivers.sim.breathing import BreathingConfig, BreathingPattern
 
 # Heights (m above the floor) of the breathing zones on the torso.
@@ -37,6 +40,8 @@ class PersonConfig:
     """Amplitude of involuntary body sway."""
     scale: float = 1.0
     """Body size relative to an average adult."""
+    motion: BodyMotion = field(default_factory=BodyMotion)
+    """Sway of a few cm, posture shifts, arm movements, leaving the chair (none by default)."""
 
 
 def _yaw_matrix(yaw_deg: float) -> np.ndarray:
@@ -48,8 +53,9 @@ def _yaw_matrix(yaw_deg: float) -> np.ndarray:
 _BODY_TO_WORLD_FACING = np.diag([-1.0, -1.0, 1.0])
 
 
-def _body_parts(scale: float) -> tuple[meshes.Mesh, list[meshes.Mesh]]:
-    """The torso (deformable) and the rigid parts, in the body frame."""
+def _body_parts(scale: float) -> tuple[meshes.Mesh, list[meshes.Mesh], dict[int, tuple[meshes.Mesh, np.ndarray]]]:
+    """The torso (deformable), the rigid parts, and per side (+1 right, −1 left) the forearm with its elbow,
+    in the body frame."""
     s = scale
     heights = np.linspace(SEAT_HEIGHT_M + 0.02, 1.00 * s, 36)
     rel = (heights - heights[0]) / (heights[-1] - heights[0])
@@ -61,19 +67,22 @@ def _body_parts(scale: float) -> tuple[meshes.Mesh, list[meshes.Mesh]]:
         meshes.cylinder((0, 1.0 * s, zc), (0, 1.08 * s, zc), 0.05 * s),  # neck
         meshes.ellipsoid((0, 1.17 * s, zc - 0.01), (0.08 * s, 0.11 * s, 0.095 * s)),  # head
     ]
+    forearms = {}
     for side in (-1, 1):
         sx = side * 0.205 * s
+        elbow = (sx * 1.04, 0.70 * s, zc - 0.02)
+        forearms[side] = (meshes.cylinder(elbow, (side * 0.17 * s, 0.66 * s, -0.43 * s), 0.038 * s), np.array(elbow))
         rigid += [
-            meshes.cylinder((sx, 0.97 * s, zc), (sx * 1.04, 0.70 * s, zc - 0.02), 0.045 * s),  # upper arm
-            meshes.cylinder((sx * 1.04, 0.70 * s, zc - 0.02), (side * 0.17 * s, 0.66 * s, -0.43 * s), 0.038 * s),
+            meshes.cylinder((sx, 0.97 * s, zc), elbow, 0.045 * s),  # upper arm
             meshes.cylinder((side * 0.095 * s, 0.54, -0.08), (side * 0.105 * s, 0.55, -0.50 * s), 0.075 * s),  # thigh
             meshes.cylinder((side * 0.105 * s, 0.53, -0.52 * s), (side * 0.105 * s, 0.06, -0.54 * s), 0.055 * s),
             meshes.box((side * 0.105 * s, 0.03, -0.59 * s), (0.09 * s, 0.06, 0.22 * s)),  # foot
         ]
-    return torso, rigid
+    return torso, rigid, forearms
 
 
-def _chair() -> meshes.Mesh:
+def chair() -> meshes.Mesh:
+    """An office chair in the body frame (seat, backrest, legs)."""
     parts = [
         meshes.box((0, SEAT_HEIGHT_M - 0.025, -0.225), (0.46, 0.05, 0.46)),  # seat
         meshes.box((0, 0.72, 0.0), (0.44, 0.50, 0.03)),  # backrest (chest and abdomen height)
@@ -96,11 +105,16 @@ class Person:
         self.breathing = BreathingPattern(config.breathing, seed=seed)
         self._rotation = _yaw_matrix(config.yaw_deg) @ _BODY_TO_WORLD_FACING
         self._origin = np.array([config.lateral_m, floor_y, config.distance_m])
-        torso, rigid = _body_parts(config.scale)
+        torso, rigid, forearms = _body_parts(config.scale)
         self._torso_v, torso_t = torso
-        self._rigid_v, rigid_t = meshes.merge(rigid)
+        self._rigid_v, rigid_t = meshes.merge(rigid + [forearms[side][0] for side in (1, -1)])
         self._triangles = np.vstack([torso_t, rigid_t + len(self._torso_v)]).astype(np.uint32)
-        self._chair = _chair()
+        # Forearm vertex ranges in the rigid block, and their elbows (the last two meshes merged).
+        n_right, n_left = len(forearms[1][0][0]), len(forearms[-1][0][0])
+        end = len(self._rigid_v)
+        self._forearms = {1: (slice(end - n_left - n_right, end - n_left), forearms[1][1]),
+                          -1: (slice(end - n_left, end), forearms[-1][1])}
+        self._chair = chair()
         front = np.clip(-(self._torso_v[:, 2] - (-0.03 - 0.12 * config.scale)) / 0.11, 0, 1) ** 2
         self._chest_w = front * _zone_weight(self._torso_v[:, 1], CHEST_HEIGHT_M * config.scale)
         self._abdomen_w = front * _zone_weight(self._torso_v[:, 1], ABDOMEN_HEIGHT_M * config.scale)
@@ -122,12 +136,29 @@ class Person:
         """Involuntary body displacement in the body frame (m)."""
         return self._sway_a * np.sin(2 * np.pi * self._sway_f * t + self._sway_p).sum(axis=1)
 
-    def body_mesh(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """World-frame vertices (float32) and triangles (uint32) of the body at time ``t``."""
+    def present(self, t: float) -> bool:
+        """Whether the person is in their chair at ``t`` (a person who stood up is not rendered)."""
+        return self.config.motion.present(t)
+
+    def _moved(self, v: np.ndarray, t: float) -> np.ndarray:
+        """Body-frame points moved by the person's motion (sway, posture) and involuntary sway at ``t``."""
+        return self.config.motion.apply(v, t) + self.sway(t)
+
+    def body_mesh(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """World-frame vertices (float32) and triangles (uint32) of the body at time ``t``; None when absent."""
+        if not self.present(t):
+            return None
         chest, abdomen = float(self.breathing.chest(t)), float(self.breathing.abdomen(t))
         torso = self._torso_v.copy()
         torso[:, 2] -= self._chest_w * chest + self._abdomen_w * abdomen
-        v = np.vstack([torso, self._rigid_v]) + self.sway(t)
+        rigid = self._rigid_v
+        for side, (rows, elbow) in self._forearms.items():
+            angle = self.config.motion.forearm_rotation(t, side)
+            if angle:
+                rigid = rigid.copy() if rigid is self._rigid_v else rigid
+                lift = Rotation.from_euler("x", angle).as_matrix()
+                rigid[rows] = (rigid[rows] - elbow) @ lift.T + elbow
+        v = self._moved(np.vstack([torso, rigid]), t)
         return self._to_world(v).astype(np.float32), self._triangles
 
     def chair_mesh(self) -> meshes.Mesh:
@@ -138,7 +169,7 @@ class Person:
         """World position of the chest wall's centre, with breathing and sway."""
         local = np.array([0.0, CHEST_HEIGHT_M * self.config.scale, self._front_z])
         local[2] -= float(self.breathing.chest(t))
-        return self._to_world(local + self.sway(t))
+        return self._to_world(self._moved(local[None, :], t)[0])
 
     def truth(self, t: float) -> dict[str, float]:
         return {

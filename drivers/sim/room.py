@@ -20,6 +20,9 @@ class RoomConfig:
     """Wall behind the device's nominal position (the base backs towards it)."""
     ceiling_m: float = 2.7
     furniture: bool = True
+    desk_from_people_m: float = -0.4
+    """Where the desk (and its monitor) stands along the axis, relative to the farthest person: in front of
+    them (−0.4, beside a single person) or behind the group (> 0.3), where it hides nobody seated across the room."""
 
 
 def room_mesh(config: RoomConfig, floor_y: float, far_z: float) -> meshes.Mesh:
@@ -37,8 +40,8 @@ def room_mesh(config: RoomConfig, floor_y: float, far_z: float) -> meshes.Mesh:
     ]
     if config.furniture:
         parts += [
-            meshes.box((1.45, floor_y - 0.375, far_z - 0.4), (1.2, 0.75, 0.6)),  # desk
-            meshes.box((1.55, floor_y - 0.95, far_z - 0.2), (0.5, 0.35, 0.05)),  # monitor on it
+            meshes.box((1.45, floor_y - 0.375, far_z + config.desk_from_people_m), (1.2, 0.75, 0.6)),  # desk
+            meshes.box((1.55, floor_y - 0.95, far_z + config.desk_from_people_m + 0.2), (0.5, 0.35, 0.05)),  # monitor
             meshes.box((-1.75, floor_y - 0.9, far_z + 0.5), (0.6, 1.8, 0.45)),  # cabinet
             meshes.box((-0.9, floor_y - 0.2, back - 0.5), (0.4, 0.4, 0.4)),  # planter
             *[meshes.ellipsoid((-0.9 + dx, floor_y - 0.55 - dy, back - 0.5 + dz), (r, r * 0.8, r))  # a bush

@@ -17,6 +17,7 @@ import open3d as o3d
 
 from drivers.sim.motion import BackAndForth, DeviceMotion, Stationary
 from drivers.sim.people import CHEST_HEIGHT_M, Person, PersonConfig
+from drivers.sim.props import Prop
 from drivers.sim.room import RoomConfig, room_mesh
 from drivers.sim.sensors import SensorModel
 
@@ -34,6 +35,8 @@ class SceneConfig:
     room: RoomConfig = field(default_factory=RoomConfig)
     radar_position: np.ndarray | None = None
     """World position of the UWB radar; None: beside the first person, outside the LiDAR's view."""
+    props: list[Prop] = field(default_factory=list)
+    """Person-sized non-people near the participants (a coat on a chair, a plant)."""
 
 
 @dataclass
@@ -67,7 +70,8 @@ class Scene:
             else default_radar_position(self.people, config.camera_height_m)
         )
         far = max((p.distance_m for p in config.people), default=2.0)
-        static = [room_mesh(config.room, self.floor_y, far)] + [p.chair_mesh() for p in self.people]
+        static = ([room_mesh(config.room, self.floor_y, far)] + [p.chair_mesh() for p in self.people]
+                  + [prop.mesh(self.floor_y) for prop in config.props])
         self._static = o3d.t.geometry.RaycastingScene()
         for v, tri in static:
             self._static.add_triangles(
@@ -136,13 +140,13 @@ class Scene:
         depth = hit_static["t_hit"].numpy()
         normals = hit_static["primitive_normals"].numpy()
         labels = np.zeros(len(dirs), np.uint8)
-        bodies = [person.body_mesh(t) for person in self.people]
-        pixels = self._footprint([v for v, _ in bodies], pose, sensor) if bodies else None
+        bodies = [(i, mesh) for i, person in enumerate(self.people) if (mesh := person.body_mesh(t)) is not None]
+        pixels = self._footprint([v for _, (v, _) in bodies], pose, sensor) if bodies else None
         if pixels is not None:
             # Only the rays that can reach a person are cast against the (rebuilt) body meshes.
             dynamic = o3d.t.geometry.RaycastingScene()
-            lut = np.zeros(len(bodies) + 2, np.uint8)
-            for i, (v, tri) in enumerate(bodies):
+            lut = np.zeros(len(self.people) + 2, np.uint8)
+            for i, (v, tri) in bodies:
                 lut[dynamic.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(tri))] = i + 1
             hit = self._cast(dynamic, origin, dirs[pixels])
             t_dyn = hit["t_hit"].numpy()

@@ -11,7 +11,8 @@ from rig.lazy_commands import lazy_table
 
 # name: (help, module, name of its add-arguments function, name of its runner)
 _TABLE: dict[str, tuple[str, str, str, str]] = {
-    "accuracy": ("respiration-rate error over the simulated speed × distance grid (MICP, ICP-only, direct RoI)",
+    "accuracy": ("respiration-rate error over the simulated speed × distance grid (MICP, ICP-only, direct RoI); "
+                 "--grid hard: sideways motion, sway, posture, arms, props, re-entry, 1–3 people, with identity",
                  "rig.bench.accuracy", "add_arguments", "bench_accuracy"),
     "speed": ("frames per second of the whole pipeline on a 60 s L515 trial, per stage",
               "rig.bench.speed", "add_arguments", "bench_speed"),

@@ -116,9 +116,13 @@ def summarise(results: list[dict]) -> dict:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--quick", action="store_true", help="reduced grid (3 speeds × 3 distances, 1 seed, 30 s)")
-    parser.add_argument("--seeds", type=int, default=None, help="trials per cell (default 3, quick 1)")
-    parser.add_argument("--duration", type=float, default=None, help="per trial, s (default 60, quick 30)")
+    parser.add_argument("--grid", choices=("paper", "hard"), default="paper",
+                        help="paper: one still person, speed × distance (default); hard: sideways drift and yaw, "
+                             "sway, posture, arms, plant and coat, re-entry, 1–3 people, with identity figures")
+    parser.add_argument("--quick", action="store_true",
+                        help="reduced grid (paper: 3 speeds × 3 distances, 1 seed, 30 s; hard: 3 cells, 1 seed)")
+    parser.add_argument("--seeds", type=int, default=None, help="trials per cell (default paper 3, hard 2; quick 1)")
+    parser.add_argument("--duration", type=float, default=None, help="per trial, s (default 60, quick and hard 30)")
     parser.add_argument("--rate", type=float, default=10.0, help="frames analysed per second, Hz (default 10)")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
     parser.add_argument("--log", default=None,
@@ -128,9 +132,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def bench_accuracy(args: argparse.Namespace) -> int:
     from rig.progress import progress_bar
 
-    seeds = args.seeds or (1 if args.quick else 3)
-    duration = args.duration or (30.0 if args.quick else 60.0)
-    cases = make_cases(args.quick, seeds, duration, args.rate)
+    hard = args.grid == "hard"
+    seeds = args.seeds or (1 if args.quick else 2 if hard else 3)
+    duration = args.duration or (30.0 if args.quick or hard else 60.0)
+    if hard:
+        from rig.bench.hard_grid import make_hard_cases, print_hard_table, run_hard_case, summarise_hard
+
+        cases, run, summarise_all, print_report = (make_hard_cases(args.quick, seeds, duration, args.rate),
+                                                   run_hard_case, summarise_hard, print_hard_table)
+    else:
+        cases, run, summarise_all, print_report = (make_cases(args.quick, seeds, duration, args.rate), run_case,
+                                                   summarise, _print_table)
     results: list[dict] = []
     log = open(args.log, "a") if args.log else None
 
@@ -145,18 +157,18 @@ def bench_accuracy(args: argparse.Namespace) -> int:
         if args.jobs > 1:
             os.environ.setdefault("OMP_NUM_THREADS", "1")
             with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-                for future in as_completed([pool.submit(run_case, c) for c in cases]):
+                for future in as_completed([pool.submit(run, c) for c in cases]):
                     done(future.result())
         else:
             for c in cases:
-                done(run_case(c))
+                done(run(c))
     if log is not None:
         log.close()
-    report = summarise(results)
+    report = summarise_all(results)
     if args.json:
         strict_json.emit(report)
     else:
-        _print_table(report)
+        print_report(report)
     return 0
 
 
