@@ -355,10 +355,15 @@ class Analyzer:
         if len(points) < 200:
             return None
         verdict = judge(points, top_visible=inst.bbox_px[1] > 2, config=self.config.shape)
-        if not verdict.person:
-            self._rejected[inst.track_id] = {"track_id": inst.track_id, "bbox_px": list(inst.bbox_px),
-                                             "frame": frame.index, "reason": verdict.reason,
-                                             "seen": self._seen[inst.track_id]}
+        judged = self._rejected.get(inst.track_id)
+        # Each check votes; a candidate becomes a target once its passes outnumber its failures, so one lucky
+        # frame of a plant whose top looks narrow does not make it a person.
+        tally = (judged["tally"] if judged else 0) + (1 if verdict.person else -1)
+        if tally < 1:
+            self._rejected[inst.track_id] = {
+                "track_id": inst.track_id, "bbox_px": list(inst.bbox_px), "frame": frame.index,
+                "reason": verdict.reason if not verdict.person else judged["reason"] if judged else "",
+                "seen": self._seen[inst.track_id], "tally": tally}
             return None
         self._rejected.pop(inst.track_id, None)
         try:
@@ -489,7 +494,7 @@ class Analyzer:
         for i, r in enumerate(results):
             r.id = i
             r.tracked_share = r.frames / max(self.frames, 1)
-        rejected = [{k: v for k, v in r.items() if k != "seen"} for tid, r in sorted(self._rejected.items())
+        rejected = [{k: v for k, v in r.items() if k not in ("seen", "tally")} for tid, r in sorted(self._rejected.items())
                     if tid not in self.tracks and self._seen.get(tid, 0) >= max(10, self.config.min_track_share * self.frames)]
         stage_ms = {k: v * 1e3 / max(self.frames, 1) for k, v in self.timer.total.items()}
         warnings = list(self.warnings)

@@ -23,8 +23,9 @@ class ShapeConfig:
     """The top of the cloud taken as the head (its upper half)."""
     shoulder_band_m: tuple[float, float] = (0.30, 0.45)
     """Below the top of the head: shoulders and upper chest."""
-    max_head_width_m: float = 0.20
-    """A head seen from the front is about 0.15 m across, from the side (its length) about 0.20."""
+    max_head_width_m: float = 0.18
+    """A head seen from the front is about 0.15 m across, from the side (its length) about 0.19 at its widest
+    and less over its top 0.12 m; plants measured 0.17–0.41 (0.20 admitted a plant at 4 m)."""
     min_shoulder_ratio: float = 1.4
     """Shoulders are 2–4× a head's width facing the device, about 1.8× turned 60° (measured), less sideways."""
     min_points: int = 10

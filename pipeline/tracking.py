@@ -82,7 +82,14 @@ class InstanceTracker:
 
     def _cost(self, track: _Remembered, part: np.ndarray, box: tuple[int, int, int, int],
               centre: np.ndarray | None, size: np.ndarray | None) -> float:
-        """0–1 by overlap (1 − IoU), 1–2 by position (the gated distance), or no match."""
+        """0–1 by overlap (1 − IoU), 1–2 by position (the gated distance), 2 more for an unconfirmed track, or
+        no match. A person coming back often first shows as a flicker (the model's averaged probability on
+        the empty chair) that starts a track of its own; the person who sat there before wins over it."""
+        cost = self._match(track, part, box, centre, size)
+        return cost + 2.0 if cost < _NO_MATCH and track.hits < self.confirm_frames else cost
+
+    def _match(self, track: _Remembered, part: np.ndarray, box: tuple[int, int, int, int],
+               centre: np.ndarray | None, size: np.ndarray | None) -> float:
         if track.missing <= self.max_missing:
             iou = mask_iou(track.mask, part, track.box, box)
             if iou >= self.min_iou:

@@ -10,7 +10,7 @@ a :class:`~drivers.sim.scene.Scene` with, all drawn from the seed:
 - a coat on an empty chair and a potted plant beside the group, at its distance;
 - two or three people side by side (0.9 m apart), the first turned 60° away
   (the paper's multi-person set-up);
-- on odd seeds, one person leaves the chair for 4 s and comes back.
+- in every other trial (by seed, people and distance), one person leaves the chair for 4 s and comes back.
 
 The truth is the scene's as ever: each person's breaths, their pixels.
 """
@@ -47,7 +47,7 @@ class HardTrial:
     body_motion: bool = True
     props: bool = True
     reentry: bool | None = None
-    """One person leaves for 4 s mid-trial; None: on odd seeds."""
+    """One person leaves for 4 s mid-trial; None: when seed + people + distance (m, rounded) is odd."""
     rates_bpm: tuple[float, ...] | None = None
     """Each person's mean breathing rate; None: drawn (8–24 bpm)."""
 
@@ -59,7 +59,8 @@ def _rng(trial: HardTrial) -> np.random.Generator:
 
 def _people(trial: HardTrial, rng: np.random.Generator) -> list[PersonConfig]:
     out = []
-    reentry = trial.reentry if trial.reentry is not None else trial.seed % 2 == 1
+    reentry = (trial.reentry if trial.reentry is not None
+               else (trial.seed + trial.people + int(round(trial.distance_m))) % 2 == 1)
     leaver = int(rng.integers(trial.people))
     for i in range(trial.people):
         rate = trial.rates_bpm[i] if trial.rates_bpm is not None else float(rng.uniform(8, 24))

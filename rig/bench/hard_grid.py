@@ -3,7 +3,7 @@
 Cells are (people, base speed, distance): one person at 1–5 m, two and three side by side at 2–3 m (the
 first turned 60°). Every trial adds what :mod:`drivers.sim.scenarios` draws from its seed: the base's
 sideways drift and yaw, each person's sway, a posture shift and an arm movement, a plant and a coat on a
-chair beside the group, and on odd seeds one person leaving for 4 s. Per trial the reported targets are
+chair beside the group, and in every other trial one person leaving for 4 s. Per trial the reported targets are
 matched to the people present (Hungarian on box overlap); per cell the bench gives the MICP rate error of
 every matched person, the people found exactly once, the targets that match nobody (phantoms: fragments,
 plants, coats), and the share of frames each person was tracked. Goals (issue 12): every person found
@@ -141,7 +141,7 @@ def print_hard_table(report: dict) -> None:
     from rig import terminal
 
     table = Table(title="Harder grid: MICP rate error (%) and identity — simulated L515 "
-                        "(sideways drift + yaw, sway, posture, arms, plant + coat, re-entry on odd seeds)")
+                        "(sideways drift + yaw, sway, posture, arms, plant + coat, re-entry in every other trial)")
     for name in ("people", "speed m/s", "distance m", "trials", "median err %", "max err %", "found / present",
                  "phantoms", "rejected", "everyone once", "tracked (median)"):
         table.add_column(name, justify="right")
