@@ -24,7 +24,7 @@ import numpy as np
 from pipeline import baselines, respiration
 from pipeline.micp import ICPConfig, PairResult, ReferenceCloud, constant_velocity_init, register_pair, roi_weights
 from pipeline.person_shape import ShapeConfig, judge
-from pipeline.pointcloud import CloudConfig, person_cloud
+from pipeline.pointcloud import CloudConfig, person_cloud, upper_body
 from pipeline.roi import RoiSpec, select_roi
 from pipeline.segmentation import (SegmentationConfig, mask_box, mask_iou, person_mask, segment_probability,
                                    split_instances)
@@ -59,6 +59,9 @@ class PipelineConfig:
     0.01 mm cost 1.8× the time and changed nothing measurable (correlation of y(t) with the true chest
     motion 0.933 vs 0.932 on a 20 cm/s, 2 m trial)."""
     roi: RoiSpec = RoiSpec()
+    upper_body_m: float | None = 0.72
+    """Register only the body this far below the top of the head (see :func:`pipeline.pointcloud.upper_body`):
+    the chair, the floor and the lower legs do not sway with the person. None: the whole person."""
     roi_weight: float = 0.2
     """MICP weight of RoI points (the paper's 0.2; others 1)."""
     signed: bool = True
@@ -355,6 +358,8 @@ class Analyzer:
         if len(points) < 200:
             return None
         verdict = judge(points, top_visible=inst.bbox_px[1] > 2, config=self.config.shape)
+        body = upper_body(points, self.config.upper_body_m)
+        points, pixels = points[body], pixels[body]
         judged = self._rejected.get(inst.track_id)
         # Each check votes; a candidate becomes a target once its passes outnumber its failures, so one lucky
         # frame of a plant whose top looks narrow does not make it a person.
@@ -455,6 +460,7 @@ class Analyzer:
                 continue
             started = self.timer.start()
             source, _ = person_cloud(frame.depth_m, inst.mask, frame.intrinsics, self.config.source_cloud)
+            source = source[upper_body(source, self.config.upper_body_m)]
             started = self.timer.add("cloud", started)
             if len(source) < 50:
                 continue

@@ -109,3 +109,21 @@ def person_cloud(depth_m: np.ndarray, mask: np.ndarray, intrinsics: np.ndarray,
         points, pixels = points[first], pixels[first]
     keep = statistical_outlier_removal(points, config.sor_neighbours, config.sor_std_ratio)
     return points[keep], pixels[keep]
+
+
+def upper_body(points: np.ndarray, extent_m: float | None) -> np.ndarray:
+    """Which points of a person cloud (camera frame, y down) lie within ``extent_m`` below its top: the body
+    above the seat.
+
+    A seated person's mask takes in the chair's seat and legs and the floor at their feet (a third of the
+    mask's pixels at 2 m on the simulated grid), and their lower legs stay on the floor when they sway. Those
+    points do not move with the body, so when it sways fore and aft by a couple of centimetres ICP and MICP
+    weigh them differently and their difference picks up the sway: on a 3 m trial with 2.5 cm of sway at
+    0.11 Hz, 8.9 bpm measured for 21.6. Without them, 21.3. A seated adult's head top is 0.8–0.9 m above the
+    seat; 0.72 m keeps head, shoulders, arms, chest, abdomen and the lap, and drops the seat and below.
+    ``None`` keeps every point (the paper's whole-person cloud).
+    """
+    if extent_m is None or not len(points):
+        return np.ones(len(points), bool)
+    top = np.percentile(points[:, 1], 0.5)
+    return points[:, 1] < top + extent_m

@@ -37,14 +37,15 @@ def print_summary(path: Path, result: AnalysisResult, truth: list[float] | None)
     console = terminal.console()
     table = Table(title=f"{path.name}: {result.frames} frames, {result.duration_s:.1f} s")
     for col in ("target", "bbox (px)", "rate bpm (MICP)", "spectral", "eq.4 |·|", "ICP only", "direct RoI",
-                "frames", "re-seeds"):
+                "frames", "tracked", "re-seeds"):
         table.add_column(col, justify="right")
     if truth:
         table.add_column("truth bpm (sim)", justify="right")
     for t in result.targets:
         row = [str(t.id), ",".join(map(str, t.bbox_px)), _fmt(t.micp.rate_bpm), _fmt(t.micp.spectral_rate_bpm),
                _fmt(t.micp_abs.rate_bpm), _fmt(t.icp_only.rate_bpm if t.icp_only else None),
-               _fmt(t.direct.rate_bpm if t.direct else None), str(t.frames), str(t.reseeds)]
+               _fmt(t.direct.rate_bpm if t.direct else None), str(t.frames), f"{t.tracked_share:.0%}",
+               str(t.reseeds)]
         if truth:
             row.append(", ".join(f"{r:.2f}" for r in truth))
         table.add_row(*row)
