@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import baselines, respiration
+from pipeline import baselines, projection, respiration
 from pipeline.micp import ICPConfig, PairResult, ReferenceCloud, constant_velocity_init, register_pair, roi_weights
 from pipeline.pointcloud import CloudConfig, person_cloud
 from pipeline.roi import RoiSpec, select_roi
@@ -61,6 +61,10 @@ class PipelineConfig:
     """MICP weight of RoI points (the paper's 0.2; others 1)."""
     signed: bool = True
     """y(t) as the signed ICP − MICP difference (default) or eq. 4's difference of absolute values."""
+    projection: str = "z"
+    """Axis y(t) takes of the translations (pipeline/projection.py): ``z`` (the paper's), ``normal`` (the RoI
+    surface's) or ``principal`` (of the ICP − MICP difference). ``rig bench projection`` (30 s trials at 2 m,
+    yaw 0–60°, 0–0.2 m/s) found no option clearly better than z, so z stays the default; see that bench."""
     rate: respiration.RateConfig = respiration.RateConfig()
     relock: RelockConfig = RelockConfig()
     model: Any = None
@@ -73,6 +77,9 @@ class PipelineConfig:
     min_track_share: float = 0.3
     """A target must be seen in this share of the frames to be reported (drops segmentation flukes)."""
     baselines: bool = True
+
+    def __post_init__(self) -> None:
+        projection.check_projection(self.projection)
 
 
 @dataclass
@@ -89,6 +96,8 @@ class TargetTrack:
     t_s: list[float] = field(default_factory=list)
     icp: list[np.ndarray] = field(default_factory=list)
     micp: list[np.ndarray] = field(default_factory=list)
+    icp_rotation: list[np.ndarray] = field(default_factory=list)
+    micp_rotation: list[np.ndarray] = field(default_factory=list)
     icp_fitness: list[float] = field(default_factory=list)
     micp_fitness: list[float] = field(default_factory=list)
     direct: list[float] = field(default_factory=list)
@@ -129,6 +138,14 @@ class TargetResult:
     micp_abs: respiration.RespirationEstimate
     icp_only: respiration.RespirationEstimate | None
     direct: respiration.RespirationEstimate | None
+    axes: dict[str, np.ndarray] = field(default_factory=dict)
+    """Every projection's unit axis (camera frame), by name; ``micp`` used ``axes[config.projection]``."""
+    icp_rotation: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    micp_rotation: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    """Per-frame rotations beside the translations (N × 3 × 3): with them a translation can be referred
+    to a point other than the camera's optical centre (pipeline/projection.py)."""
+    roi_centroid: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Centroid of the reference RoI points (camera frame of the reference frame)."""
 
     @property
     def respiration_rate_bpm(self) -> float:
@@ -418,6 +435,8 @@ class Analyzer:
                     new.t_s.append(t_s)
                     new.icp.append(np.zeros(3))
                     new.micp.append(np.zeros(3))
+                    new.icp_rotation.append(np.eye(3))
+                    new.micp_rotation.append(np.eye(3))
                     new.icp_fitness.append(1.0)
                     new.micp_fitness.append(1.0)
                     new.direct.append(baselines.direct_roi_depth(new.reference, new.roi, new.reference.points)
@@ -436,6 +455,8 @@ class Analyzer:
             track.t_s.append(t_s)
             track.icp.append(pair.icp.translation)
             track.micp.append(pair.micp.translation)
+            track.icp_rotation.append(pair.icp.transform[:3, :3])
+            track.micp_rotation.append(pair.micp.transform[:3, :3])
             track.icp_fitness.append(pair.icp.fitness)
             track.micp_fitness.append(pair.micp.fitness)
             if self.config.baselines:
@@ -447,14 +468,24 @@ class Analyzer:
         t = np.asarray(track.t_s)
         icp, micp = np.asarray(track.icp), np.asarray(track.micp)
         cfg = self.config
+        roi_points, roi_normals = track.reference.points[track.roi], track.reference.normals[track.roi]
+        centroid = roi_points.mean(axis=0)
+        icp_r, micp_r = np.asarray(track.icp_rotation), np.asarray(track.micp_rotation)
+        axes = {}
+        for name in projection.PROJECTIONS:
+            icp_n, micp_n = (projection.translations_for(name, tr, rot, centroid) for tr, rot in ((icp, icp_r), (micp, micp_r)))
+            axes[name] = projection.projection_axis(name, t, icp_n, micp_n, roi_points, roi_normals, cfg.rate)
+            if name == cfg.projection:
+                icp_y, micp_y = projection.project(icp_n, axes[name]), projection.project(micp_n, axes[name])
         return TargetResult(
             id=-1, track_id=track.track_id, bbox_px=track.first_bbox, frames=len(t), reseeds=track.reseeds, failed_frames=track.failed,
             roi_points=int(track.roi.sum()), reference_points=len(track.reference),
             t_s=t, icp_translation=icp, micp_translation=micp,
-            micp=respiration.estimate(t, respiration.eq4_signal(icp[:, 2], micp[:, 2], signed=cfg.signed), cfg.rate),
-            micp_abs=respiration.estimate(t, respiration.eq4_signal(icp[:, 2], micp[:, 2], signed=not cfg.signed), cfg.rate),
+            micp=respiration.estimate(t, respiration.eq4_signal(icp_y, micp_y, signed=cfg.signed), cfg.rate),
+            micp_abs=respiration.estimate(t, respiration.eq4_signal(icp_y, micp_y, signed=not cfg.signed), cfg.rate),
             icp_only=respiration.estimate(t, baselines.icp_only_signal(icp[:, 2]), cfg.rate) if cfg.baselines else None,
             direct=respiration.estimate(t, np.asarray(track.direct), cfg.rate) if cfg.baselines else None,
+            axes=axes, icp_rotation=icp_r, micp_rotation=micp_r, roi_centroid=centroid,
         )
 
     def result(self) -> AnalysisResult:

@@ -60,7 +60,7 @@ def run_analyze(args: argparse.Namespace) -> int:
     if not path.exists():
         raise RigError(f"{path}: no such file or folder")
     config = PipelineConfig(roi=RoiSpec.parse(args.roi), roi_weight=args.roi_weight, signed=not args.eq4_abs,
-                            model=args.model, truth_masks=args.truth_masks)
+                            projection=args.projection, model=args.model, truth_masks=args.truth_masks)
     if args.outputs:  # before the costly analysis: a refused output path should not waste it
         check_output(args.outputs, [path], args.force)
     frames, count, skipped = frames_from(path)

@@ -134,6 +134,9 @@ def _add_analyze(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--roi", default="auto", help="auto | u0,v0,u1,v1 (pixels, first frame) | a mask image")
     p.add_argument("--roi-weight", type=float, default=0.2, help="MICP weight of RoI points")
     p.add_argument("--eq4-abs", action="store_true", help="use eq. 4's |ICP| − |MICP| instead of the signed difference")
+    p.add_argument("--projection", default="z", metavar="z|normal|principal",
+                   help="axis of the ICP − MICP difference: z (camera, the paper's; default), normal (of the RoI "
+                        "surface) or principal (of the difference over the trial)")
     p.add_argument("--model", default=None, help="another ONNX person-segmentation model")
     p.add_argument("--truth-masks", action="store_true", help="use the simulator's masks instead of segmentation")
     p.add_argument("--outputs", default=None, metavar="FILE",

@@ -13,6 +13,8 @@ from rig.lazy_commands import lazy_table
 _TABLE: dict[str, tuple[str, str, str, str]] = {
     "accuracy": ("respiration-rate error over the simulated speed × distance grid (MICP, ICP-only, direct RoI)",
                  "rig.bench.accuracy", "add_arguments", "bench_accuracy"),
+    "projection": ("projection axis (z, RoI normal, principal) and automatic vs hand-drawn RoI, for a person "
+                   "turned 0–60° from the camera", "rig.bench.projection", "add_arguments", "bench_projection"),
     "speed": ("frames per second of the whole pipeline on a 60 s L515 trial, per stage",
               "rig.bench.speed", "add_arguments", "bench_speed"),
     "micp": ("ICP/MICP registration time and iterations on synthetic person clouds",
