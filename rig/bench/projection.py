@@ -179,11 +179,11 @@ def run_case(case: Case) -> dict:
 
 
 def make_cases(yaws: list[float], speeds: list[float], distance_m: float, seeds: int, duration_s: float,
-               fps: float, truth_masks: bool) -> list[Case]:
+               fps: float, truth_masks: bool, first_seed: int = 0) -> list[Case]:
     cases = []
     for yaw in yaws:
         for v in speeds:
-            for s in range(seeds):
+            for s in range(first_seed, first_seed + seeds):
                 rng = np.random.default_rng([int(round(yaw)), int(round(v * 100)), s])
                 cases.append(Case(yaw, v, distance_m, seed=1000 * s + int(round(yaw)) * 10 + int(round(v * 100)),
                                   rate_bpm=float(rng.uniform(8, 24)), duration_s=duration_s, fps=fps,
@@ -296,6 +296,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speeds", default="0,0.1,0.2", help="base speeds, m/s, comma-separated (default 0,0.1,0.2)")
     parser.add_argument("--distance", type=float, default=2.0, help="distance to the person's back, m (default 2)")
     parser.add_argument("--seeds", type=int, default=1, help="trials per yaw × speed (default 1)")
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="index of the first trial seed (another run's --seeds continues where it stopped)")
     parser.add_argument("--duration", type=float, default=30.0, help="per trial, s (default 30)")
     parser.add_argument("--rate", type=float, default=10.0, help="frames analysed per second, Hz (default 10)")
     parser.add_argument("--truth-masks", action="store_true",
@@ -349,11 +351,12 @@ def bench_projection(args: argparse.Namespace) -> int:
     yaws, speeds = _floats(args.yaws, "--yaws"), _floats(args.speeds, "--speeds")
     if not all(0 <= y <= 90 for y in yaws):
         raise RigError(f"--yaws {args.yaws}: each in 0–90 deg")
-    if args.seeds < 1 or args.jobs < 1:
-        raise RigError("--seeds and --jobs must be ≥ 1")
+    if args.seeds < 1 or args.jobs < 1 or args.first_seed < 0:
+        raise RigError("--seeds and --jobs must be ≥ 1, --first-seed ≥ 0")
     for v in speeds:  # the simulator's own limits, one clear line each
         SimulatedTrial(speed_m_s=v, distance_m=args.distance, duration_s=args.duration, rate_hz=args.rate).validate()
-    cases = make_cases(yaws, speeds, args.distance, args.seeds, args.duration, args.rate, args.truth_masks)
+    cases = make_cases(yaws, speeds, args.distance, args.seeds, args.duration, args.rate, args.truth_masks,
+                       args.first_seed)
     results: list[dict] = []
     log = open(args.log, "a") if args.log else None
 
