@@ -63,8 +63,12 @@ class PipelineConfig:
     """y(t) as the signed ICP − MICP difference (default) or eq. 4's difference of absolute values."""
     projection: str = "z"
     """Axis y(t) takes of the translations (pipeline/projection.py): ``z`` (the paper's), ``normal`` (the RoI
-    surface's) or ``principal`` (of the ICP − MICP difference). ``rig bench projection`` (30 s trials at 2 m,
-    yaw 0–60°, 0–0.2 m/s) found no option clearly better than z, so z stays the default; see that bench."""
+    surface's) or ``principal`` (of the ICP − MICP difference). z stays the default: on ``rig bench projection``
+    (30 s trials at 2 m, yaw 0–60°, 0–0.2 m/s, 30 trials) no option beat it clearly. ``principal`` ties with z
+    up to 30° and is better when the person is turned 45–60° (a further 18 trials there: median rate error
+    1.83 vs 2.83 %, mean 3.11 vs 7.11 %, better in 12, worse in 4, waveform r 0.80 vs 0.62), but over all
+    48 trials it is better in 23, short of the bench's "clear" (half the trials); ``normal`` is worse than z
+    (the visible RoI surface of a turned person is mostly the torso's side)."""
     rate: respiration.RateConfig = respiration.RateConfig()
     relock: RelockConfig = RelockConfig()
     model: Any = None

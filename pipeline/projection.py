@@ -28,6 +28,14 @@ referred ones 0.89.)
 Every axis is a unit vector in the camera frame with the sign of +z: it points
 away from the camera (its dot product with the line of sight to the RoI is
 positive), so y(t) keeps the sign of the paper's z form whatever the option.
+
+Measured (``rig bench projection``, 2 m, L515, segmentation model): up to 30°
+of yaw the three agree (rate errors within ±0.5 pp); at 45–60° the
+principal axis (5–20° from the true chest direction) beats z, whose error
+reached 24–64 % in single 60° trials; the median normal does not, because
+at 45° and beyond the automatic RoI's visible surface is mostly the side of
+the torso (its normal 55–73° from the chest's). z stays the default
+(``PipelineConfig.projection`` says why).
 """
 
 from __future__ import annotations
