@@ -67,8 +67,10 @@ class PipelineConfig:
     (30 s trials at 2 m, yaw 0–60°, 0–0.2 m/s, 30 trials) no option beat it clearly. ``principal`` ties with z
     up to 30° and is better when the person is turned 45–60° (a further 18 trials there: median rate error
     1.83 vs 2.83 %, mean 3.11 vs 7.11 %, better in 12, worse in 4, waveform r 0.80 vs 0.62), but over all
-    48 trials it is better in 23, short of the bench's "clear" (half the trials); ``normal`` is worse than z
-    (the visible RoI surface of a turned person is mostly the torso's side)."""
+    48 trials it is better in 23, short of the bench's "clear" (half the trials), and at 4 m (yaw 0 and 30°,
+    8 trials) it fails: its axis lands 62–66° off the chest's, on noise across the line of sight (median
+    error 33 vs 1.3 %, worse in 7 of 8). ``normal`` is worse than z at 2 m (the visible RoI surface of a
+    turned person is mostly the torso's side)."""
     rate: respiration.RateConfig = respiration.RateConfig()
     relock: RelockConfig = RelockConfig()
     model: Any = None

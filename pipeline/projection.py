@@ -34,8 +34,10 @@ of yaw the three agree (rate errors within ±0.5 pp); at 45–60° the
 principal axis (5–20° from the true chest direction) beats z, whose error
 reached 24–64 % in single 60° trials; the median normal does not, because
 at 45° and beyond the automatic RoI's visible surface is mostly the side of
-the torso (its normal 55–73° from the chest's). z stays the default
-(``PipelineConfig.projection`` says why).
+the torso (its normal 55–73° from the chest's). At 4 m the principal axis
+fails (it follows the registration noise across the line of sight, 62–66°
+from the chest's direction; median error 33 vs 1.3 % for z), so z stays the
+default (``PipelineConfig.projection`` has the numbers).
 """
 
 from __future__ import annotations
