@@ -11,10 +11,8 @@ both baselines at ≥ 10 cm/s.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,8 +128,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def bench_accuracy(args: argparse.Namespace) -> int:
-    from rig.progress import progress_bar
-
     hard = args.grid == "hard"
     seeds = args.seeds or (1 if args.quick else 2 if hard else 3)
     duration = args.duration or (30.0 if args.quick or hard else 60.0)
@@ -143,27 +139,9 @@ def bench_accuracy(args: argparse.Namespace) -> int:
     else:
         cases, run, summarise_all, print_report = (make_cases(args.quick, seeds, duration, args.rate), run_case,
                                                    summarise, _print_table)
-    results: list[dict] = []
-    log = open(args.log, "a") if args.log else None
+    from rig.bench.runner import run_cases
 
-    def done(r: dict) -> None:
-        results.append(r)
-        if log is not None:
-            log.write(json.dumps(r) + "\n")
-            log.flush()
-        advance()
-
-    with progress_bar("bench accuracy", len(cases)) as advance:
-        if args.jobs > 1:
-            os.environ.setdefault("OMP_NUM_THREADS", "1")
-            with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-                for future in as_completed([pool.submit(run, c) for c in cases]):
-                    done(future.result())
-        else:
-            for c in cases:
-                done(run(c))
-    if log is not None:
-        log.close()
+    results = run_cases("bench accuracy", cases, run, args.jobs, args.log)
     report = summarise_all(results)
     if args.json:
         strict_json.emit(report)

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -340,7 +338,7 @@ def _report(results: list[dict]) -> dict:
 
 
 def bench_projection(args: argparse.Namespace) -> int:
-    from rig.progress import progress_bar
+    from rig.bench.runner import run_cases
     from rig.simulate import SimulatedTrial
 
     if args.replay:
@@ -357,29 +355,7 @@ def bench_projection(args: argparse.Namespace) -> int:
         SimulatedTrial(speed_m_s=v, distance_m=args.distance, duration_s=args.duration, rate_hz=args.rate).validate()
     cases = make_cases(yaws, speeds, args.distance, args.seeds, args.duration, args.rate, args.truth_masks,
                        args.first_seed)
-    results: list[dict] = []
-    log = open(args.log, "a") if args.log else None
-
-    def done(r: dict) -> None:
-        results.append(r)
-        if log is not None:
-            log.write(strict_json.dumps(r) + "\n")
-            log.flush()
-        advance()
-
-    try:
-        with progress_bar("bench projection", len(cases)) as advance:
-            if args.jobs > 1:
-                os.environ.setdefault("OMP_NUM_THREADS", "1")
-                with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-                    for future in as_completed([pool.submit(run_case, c) for c in cases]):
-                        done(future.result())
-            else:
-                for c in cases:
-                    done(run_case(c))
-    finally:
-        if log is not None:
-            log.close()
+    results = run_cases("bench projection", cases, run_case, args.jobs, args.log)
     report = _report(results)
     if args.json:
         strict_json.emit(report)
