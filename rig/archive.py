@@ -42,11 +42,13 @@ log = logging.getLogger(__name__)
 # rig.recording (mcap, protobuf, numpy) is imported where files are read, so that building
 # the CLI parser (which declares `rig sessions` from here) stays fast.
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """2: trials are catalogued as ``recording`` before their first byte, carry the reason a trial ended
 early (``reason``) and, once recovered, the killed file they were rebuilt from (``original``).
 3: a trial recorded whole but outside the rig profile's quality limits is ``degraded``; every trial
-carries its measured quality numbers, verdict and reasons (``quality``, JSON, :mod:`rig.quality`)."""
+carries its measured quality numbers, verdict and reasons (``quality``, JSON, :mod:`rig.quality`).
+4: ``analyses``: every re-analysis result (``rig reanalyze``) under the hash of the full settings that
+produced it, with the pipeline version; a trial's own ``scores`` (from ``rig run`` / ``rig score``) stay."""
 CATALOG_NAME = "catalog.sqlite"
 MANIFEST_NAME = "manifest.json"
 LOCK_NAME = ".rig-session.lock"
@@ -89,6 +91,25 @@ CREATE TABLE IF NOT EXISTS trials (
 );
 CREATE INDEX IF NOT EXISTS trials_by_session ON trials(session_id);
 """
+
+_ANALYSES_SCHEMA = """
+CREATE TABLE IF NOT EXISTS analyses (
+    trial_id TEXT NOT NULL,
+    settings_hash TEXT NOT NULL,
+    pipeline_version TEXT NOT NULL,
+    settings TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('ok', 'failed')),
+    scores TEXT,
+    error TEXT NOT NULL DEFAULT '',
+    trial_sha256 TEXT NOT NULL DEFAULT '',
+    elapsed_s REAL,
+    PRIMARY KEY (trial_id, settings_hash)
+);
+CREATE INDEX IF NOT EXISTS analyses_by_settings ON analyses(settings_hash);
+"""
+"""One row per (trial, settings hash): created after the trials table and without a REFERENCES clause, so
+that rebuilding ``trials`` in a migration (a rename) never rewrites this table's schema."""
 
 _NAME_PART = r"[A-Z][a-z]+"
 _LOOKS_LIKE_NAME = re.compile(rf"^{_NAME_PART}(?:[ ._-]+{_NAME_PART})+$")
@@ -231,6 +252,30 @@ class Trial:
 
 
 @dataclass(frozen=True)
+class Analysis:
+    """One re-analysis of a trial (``rig reanalyze``): the scores the settings ``settings_hash`` produced.
+
+    Kept beside the trial's own ``scores`` (never overwritten); one row per trial and settings hash."""
+
+    trial_id: str
+    settings_hash: str
+    """sha256 of the settings' canonical JSON (:func:`rig.reanalyze.settings.settings_hash`)."""
+    pipeline_version: str
+    settings: dict[str, Any]
+    created_at: str
+    status: str
+    """``ok`` (scores stored) or ``failed`` (``error`` says why; a later run tries it again)."""
+    scores: dict[str, Any] | None
+    error: str = ""
+    trial_sha256: str = ""
+    """The recording's sha256 when it was analysed."""
+    elapsed_s: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
 class Problem:
     """One verification failure: the trial and what is wrong with its file."""
 
@@ -311,7 +356,7 @@ class Archive:
             row = self.db.execute("SELECT max(version) AS v FROM schema_version").fetchone()
             if row["v"] is None:
                 self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
-            elif row["v"] < SCHEMA_VERSION:  # SQLite cannot alter a CHECK: rebuild the trials table, new columns too
+            elif row["v"] < 3:  # SQLite cannot alter a CHECK: rebuild the trials table, new columns too
                 old = [r["name"] for r in self.db.execute("PRAGMA table_info(trials)")]
                 self.db.execute("ALTER TABLE trials RENAME TO trials_old")
                 self.db.execute("DROP INDEX IF EXISTS trials_by_session")
@@ -321,9 +366,12 @@ class Archive:
                 self.db.execute(f"INSERT INTO trials({common}) SELECT {common} FROM trials_old")
                 self.db.execute("DROP TABLE trials_old")
                 self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
+            elif row["v"] < SCHEMA_VERSION:  # 3 → 4: a new table only; the trials keep their rows as they are
+                self.db.execute("INSERT INTO schema_version(version) VALUES (?)", (SCHEMA_VERSION,))
             elif row["v"] > SCHEMA_VERSION:
                 raise RigError(f"{self.catalog_path}: catalog schema version {row['v']} is newer than this rig's "
                                f"({SCHEMA_VERSION}); update lidar-rig")
+            self.db.executescript(_ANALYSES_SCHEMA)
 
     def close(self) -> None:
         self.db.close()
@@ -614,6 +662,70 @@ class Archive:
         with self.db:
             self.db.execute("UPDATE trials SET scores = ? WHERE id = ?", (json.dumps(scores), trial_id))
         return self.trial(trial_id)
+
+    # -- re-analyses (schema 4) ----------------------------------------------------------------
+    def add_analysis(self, analysis: Analysis) -> None:
+        """Store one re-analysis result, committed at once (a killed run keeps every one stored before it).
+        A success replaces an earlier failure under the same settings; the trial's own scores are untouched."""
+        self.trial(analysis.trial_id)
+        with self._write_transaction():
+            self.db.execute(
+                "INSERT OR REPLACE INTO analyses(trial_id, settings_hash, pipeline_version, settings, created_at, "
+                "status, scores, error, trial_sha256, elapsed_s) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (analysis.trial_id, analysis.settings_hash, analysis.pipeline_version,
+                 strict_json.dumps(analysis.settings, sort_keys=True), analysis.created_at, analysis.status,
+                 None if analysis.scores is None else strict_json.dumps(analysis.scores), analysis.error,
+                 analysis.trial_sha256, analysis.elapsed_s))
+
+    @staticmethod
+    def _analysis(row: sqlite3.Row) -> Analysis:
+        return Analysis(row["trial_id"], row["settings_hash"], row["pipeline_version"], json.loads(row["settings"]),
+                        row["created_at"], row["status"], json.loads(row["scores"]) if row["scores"] else None,
+                        row["error"], row["trial_sha256"], row["elapsed_s"])
+
+    def analyses(self, trial_id: str | None = None, settings_hash: str | None = None,
+                 session: str | None = None) -> list[Analysis]:
+        """Stored re-analyses, filtered by trial, settings hash and session (oldest first)."""
+        rows = self.db.execute(
+            "SELECT a.* FROM analyses a JOIN trials t ON t.id = a.trial_id "
+            "WHERE (? IS NULL OR a.trial_id = ?) AND (? IS NULL OR a.settings_hash = ?) "
+            "AND (? IS NULL OR t.session_id = ?) ORDER BY a.created_at, a.trial_id",
+            (trial_id, trial_id, settings_hash, settings_hash, session, session)).fetchall()
+        return [self._analysis(r) for r in rows]
+
+    def analysis(self, trial_id: str, settings_hash: str) -> Analysis | None:
+        found = self.analyses(trial_id, settings_hash)
+        return found[0] if found else None
+
+    def analysed(self, settings_hash: str) -> set[str]:
+        """Trials with a stored successful result under ``settings_hash`` (what a restarted run skips)."""
+        rows = self.db.execute("SELECT trial_id FROM analyses WHERE settings_hash = ? AND status = 'ok'",
+                               (settings_hash,)).fetchall()
+        return {r["trial_id"] for r in rows}
+
+    def settings_hashes(self, session: str | None = None) -> list[str]:
+        """Every settings hash with a stored result (in the session, if given), in the order first stored."""
+        rows = self.db.execute(
+            "SELECT a.settings_hash, min(a.created_at) AS first FROM analyses a JOIN trials t ON t.id = a.trial_id "
+            "WHERE ? IS NULL OR t.session_id = ? GROUP BY a.settings_hash ORDER BY first, a.settings_hash",
+            (session, session)).fetchall()
+        return [r["settings_hash"] for r in rows]
+
+    def resolve_settings(self, prefix: str, session: str | None = None) -> str:
+        """The full settings hash a (unique) prefix names; RigError naming the candidates otherwise."""
+        text = prefix.strip().lower()
+        if not text or any(c not in "0123456789abcdef" for c in text):
+            raise RigError(f"--settings {prefix!r}: expected a settings hash (hex digits; a unique prefix will do)")
+        known = self.settings_hashes(session)
+        found = [h for h in known if h.startswith(text)]
+        where = f"session {session}" if session else "this archive"
+        if not found:
+            listed = ", ".join(h[:12] for h in known) or "none (rig reanalyze stores them)"
+            raise RigError(f"--settings {prefix}: no stored results in {where} under such settings (stored: {listed})")
+        if len(found) > 1:
+            raise RigError(f"--settings {prefix}: matches {len(found)} settings ({', '.join(h[:12] for h in found)}); "
+                           "give more digits")
+        return found[0]
 
     # -- integrity and export ------------------------------------------------------------------
     def verify(self, session: str | None = None) -> list[Problem]:

@@ -345,6 +345,21 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_reanalyze(sub: argparse._SubParsersAction) -> None:
+    p = command(sub, "reanalyze", help="the pipeline and scoring again over archived trials as Dask tasks "
+                                       "(sweeps too), results stored per settings hash (docs/reanalysis.md)")
+    from rig.reanalyze.cli import add_arguments  # light: argparse only until it runs
+
+    add_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.reanalyze.cli import run_reanalyze
+
+        return run_reanalyze(args)
+
+    p.set_defaults(func=run)
+
+
 def _add_run(sub: argparse._SubParsersAction) -> None:
     from protocols import PROTOCOLS  # light: dataclasses and scripts only
 
@@ -401,6 +416,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_recover,
     _add_resync,
     _add_report,
+    _add_reanalyze,
     _add_run,
     _add_replay,
 ]

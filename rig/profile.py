@@ -162,9 +162,21 @@ class ArchiveProfile:
     root: str | None = key(None, "archive root (relative to this file's folder); unset: $RIG_RECORDINGS or ./recordings")
 
 
+@dataclass(frozen=True)
+class DaskProfile:
+    """Where ``rig reanalyze`` runs its tasks (docs/reanalysis.md): the lab's Dask scheduler, else a local cluster."""
+
+    scheduler: str | None = key(None, "address of a running Dask scheduler, tcp://HOST:PORT (e.g. one on the lab's "
+                                "SLURM cluster); unset: a local cluster on this machine")
+    workers: int | None = key(None, "local worker processes (one thread each); unset: one per core",
+                              Bound(1, 1024, "processes"))
+    worker_memory_gib: float | None = key(None, "memory limit of each local worker, GiB; unset: 90 % of the "
+                                          "machine's memory shared among them", Bound(0.25, 4096.0, "GiB"))
+
+
 SECTIONS: dict[str, type] = {"lidar": LidarProfile, "radar": RadarProfile, "robot_base": RobotBaseProfile,
                              "geometry": GeometryProfile, "quality": QualityProfile, "live": LiveProfile,
-                             "archive": ArchiveProfile}
+                             "archive": ArchiveProfile, "dask": DaskProfile}
 
 
 @dataclass(frozen=True)
@@ -181,6 +193,7 @@ class RigProfile:
     quality: QualityProfile = field(default_factory=QualityProfile)
     live: LiveProfile = field(default_factory=LiveProfile)
     archive: ArchiveProfile = field(default_factory=ArchiveProfile)
+    dask: DaskProfile = field(default_factory=DaskProfile)
 
     @property
     def radar_usb_id(self) -> tuple[int, int]:
@@ -282,6 +295,11 @@ def _check_section(where: str, made: Any) -> None:
                 raise RigError(f"{where} pairing_key: expected 64 hex digits (32 bytes)")
     if isinstance(made, LiveProfile) and (made.host != made.host.strip() or any(c.isspace() for c in made.host)):
         raise RigError(f"{where} host = {made.host!r}: expected an address or host name without spaces")
+    if isinstance(made, DaskProfile) and made.scheduler is not None:
+        scheme, sep, rest = made.scheduler.partition("://")
+        if not sep or scheme not in ("tcp", "tls", "ucx", "inproc", "ws", "wss") or not rest or " " in rest:
+            raise RigError(f"{where} scheduler = {made.scheduler!r}: expected a Dask scheduler address such as "
+                           "tcp://HOST:8786")
     if isinstance(made, LidarProfile):
         if (made.width, made.height) not in ((320, 240), (640, 480), (1024, 768)):
             raise RigError(f"{where} width × height = {made.width}×{made.height}: expected 320×240, 640×480 or 1024×768")
@@ -413,6 +431,6 @@ def with_found(profile: RigProfile, *, lidar_serial: str | None = None, radar_po
 
 
 __all__ = ["RigProfile", "LidarProfile", "RadarProfile", "RobotBaseProfile", "GeometryProfile", "QualityProfile",
-           "LiveProfile", "ArchiveProfile",
+           "LiveProfile", "ArchiveProfile", "DaskProfile",
            "SAFETY", "find_profile", "load_profile", "parse_profile", "builtin_profile", "render_profile",
            "with_found", "profile_search_path", "describe_search", "ENV_PROFILE"]

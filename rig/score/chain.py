@@ -109,10 +109,12 @@ class _FirstFrame:
             yield frame
 
 
-def analyze_lidar(path: Path, config: PipelineConfig) -> tuple[AnalysisResult, DepthFrame]:
-    """The pipeline over the file's depth frames, and its first frame."""
+def analyze_lidar(path: Path, config: PipelineConfig, parallel: bool = True,
+                  segmenter: Any = None) -> tuple[AnalysisResult, DepthFrame]:
+    """The pipeline over the file's depth frames, and its first frame. ``parallel=False`` keeps it to one
+    thread (a Dask worker that owns one core); ``segmenter`` reuses an already opened model."""
     frames = _FirstFrame(recording.iter_depth_frames(path, with_truth=config.truth_masks))
-    result = analyze_frames(frames, config)
+    result = analyze_frames(frames, config, segmenter=segmenter, parallel=parallel)
     assert frames.first is not None  # iter_depth_frames raises on a file without depth
     return result, frames.first
 
@@ -131,15 +133,16 @@ class MatchedRespiration:
 
 
 def match_respiration(path: str | Path, config: ScoreConfig = ScoreConfig(),
-                      lidar: tuple[AnalysisResult, DepthFrame] | None = None) -> MatchedRespiration:
+                      lidar: tuple[AnalysisResult, DepthFrame] | None = None, parallel: bool = True,
+                      segmenter: Any = None) -> MatchedRespiration:
     """Steps 1–4 of scoring: read the UWB stream, check the overlap, run (or take) the LiDAR pipeline,
     run the radar pipeline over the common span and associate targets. One-line RigError when a step
-    cannot be done (no UWB, no overlap, no person)."""
+    cannot be done (no UWB, no overlap, no person). ``parallel`` and ``segmenter``: as :func:`analyze_lidar`."""
     path = Path(path)
     info = recording.read_info(path)
     uwb = read_uwb_stream(path)
     start_ns, end_ns = check_overlap(path, depth_log_times_ns(path), uwb.log_time_ns, config.min_overlap_s)
-    result, first = lidar if lidar is not None else analyze_lidar(path, config.pipeline)
+    result, first = lidar if lidar is not None else analyze_lidar(path, config.pipeline, parallel, segmenter)
     if not result.targets:
         raise RigError(f"{path}: the pipeline found no person in the depth frames; nothing to score")
     keep = (uwb.log_time_ns >= start_ns) & (uwb.log_time_ns <= end_ns)
