@@ -836,8 +836,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ls.add_argument("--protocol", help="only sessions of this protocol (speed, distance, …)")
     ls.add_argument("--condition", action="append", metavar="KEY=VALUE",
                     help="session or trial condition, SI units (e.g. speed_m_s=0.1; repeatable; all must match)")
-    show = command("show", help="one session with its trials")
+    show = command("show", help="one session with its trials (their original scores, or --settings HASH's)")
     show.add_argument("session", help="a session id (rig sessions list shows them)")
+    show.add_argument("--settings", metavar="HASH", default=None,
+                      help="show the results rig reanalyze stored under these settings (a unique prefix will do) "
+                           "instead of the trials' original scores")
     verify = command("verify", help="re-read every file and its sha256; non-zero exit on any problem "
                                        "(degraded trials are listed with their reasons; their files are intact)")
     verify.add_argument("session", nargs="?", help="a session id (default: every session)")
@@ -861,6 +864,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add.add_argument("--move", action="store_true", help="move instead of copy")
 
 
+def _scores_text(scores: dict[str, Any] | None) -> str:
+    """A trial's scores in a few words: its first pair's MICP rate error against UWB."""
+    if not scores:
+        return "not scored"
+    if scores.get("error"):
+        return "scoring failed"
+    pairs = scores.get("pairs") or []
+    error = pairs[0].get("rate_error_bpm") if pairs else None
+    return "scored" + (f" (rate error {error:.3f} bpm)" if isinstance(error, (int, float)) else "")
+
+
+def _analysis_text(analysis: Analysis | None) -> str:
+    if analysis is None:
+        return "not re-analysed under these settings"
+    if analysis.status != "ok":
+        return f"re-analysis failed ({analysis.error})"
+    return "re-analysed, " + _scores_text(analysis.scores)
+
+
 def run_sessions(args: argparse.Namespace) -> int:
     with Archive(archive_root(args.root, args.rig), create=args.sessions_cmd in ("create", "add")) as archive:
         command = args.sessions_cmd
@@ -876,14 +898,33 @@ def run_sessions(args: argparse.Namespace) -> int:
             return 0
         if command == "show":
             session, trials = archive.session(args.session), archive.trials(args.session)
+            stored = archive.settings_hashes(session.id)
+            chosen = archive.resolve_settings(args.settings, session.id) if args.settings else None
+            results = {a.trial_id: a for a in archive.analyses(session=session.id, settings_hash=chosen)} \
+                if chosen else {}
             if args.json:
-                strict_json.emit(session.to_json() | {"trials": [t.to_json() for t in trials]})
+                strict_json.emit(session.to_json() | {
+                    "scores_shown": chosen or "original", "settings_stored": stored,
+                    "settings": next(iter(results.values())).settings if results else None,
+                    "trials": [t.to_json() | {
+                        "analyses": [{k: v for k, v in a.to_json().items() if k not in ("settings", "scores")}
+                                     for a in archive.analyses(t.id)],
+                        **({"analysis": {k: v for k, v in results[t.id].to_json().items() if k != "settings"}
+                            if t.id in results else None} if chosen else {})} for t in trials]})
                 return 0
             print(f"{session.id}: participant {session.participant}, protocol {session.protocol}, {session.date}, "
                   f"devices {', '.join(session.devices) or '–'}, conditions {json.dumps(session.conditions)}")
+            if chosen:
+                first = next(iter(results.values()), None)
+                print(f"scores shown: re-analysis under settings {chosen[:12]}"
+                      + (f" (pipeline {first.pipeline_version})" if first else ""))
+            else:
+                print("scores shown: original (rig run / rig score)"
+                      + (f"; re-analyses stored under {len(stored)} settings: {', '.join(h[:12] for h in stored)} "
+                         "(--settings HASH shows one)" if stored else ""))
             for t in trials:
                 duration = "–" if t.duration_s is None else f"{t.duration_s:.1f} s"
-                scored = "scored" if t.scores else "not scored"
+                scored = _scores_text(t.scores) if not chosen else _analysis_text(results.get(t.id))
                 why = f" ({t.reason})" if t.reason and t.status != "degraded" else ""
                 quality = "quality " + ((t.quality or {}).get("status") or "not gated")
                 print(f"  {t.name}  {t.status}{why}  {duration}  {', '.join(t.devices)}  {scored}  {quality}  "

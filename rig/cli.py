@@ -334,6 +334,12 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
                    help="pool degraded trials too (default: drawn and marked, left out of pooled numbers)")
     p.add_argument("--force", action="store_true",
                    help="replace files in the report folder that an earlier report did not write")
+    p.add_argument("--settings", metavar="HASH", default=None,
+                   help="show the results rig reanalyze stored under these settings (a unique prefix will do), the "
+                        "series computed with them; default: the trials' original scores")
+    p.add_argument("--sweep", action="store_true",
+                   help="add the sweep: MICP error (median, 25–75 %%) per speed and distance against each parameter "
+                        "the session's stored settings vary (rig reanalyze --sweep)")
 
     def run(args: argparse.Namespace) -> int:
         from rig.archive import archive_root

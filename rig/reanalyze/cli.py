@@ -207,7 +207,7 @@ def run_reanalyze(args: argparse.Namespace) -> int:
             "workers": summary.workers, "scheduler": summary.scheduler, "dashboard": summary.dashboard,
             "settings": rows,
             "results": [{"trial": o.trial_id, "settings_hash": o.settings_hash, "ok": o.ok,
-                         "elapsed_s": o.elapsed_s, "rate_error_bpm": _pair(o.scores).get("rate_error_bpm"),
+                         "elapsed_s": o.elapsed_s, "worker": o.worker, "rate_error_bpm": _pair(o.scores).get("rate_error_bpm"),
                          "relative_error_pct": _pair(o.scores).get("relative_error_pct")}
                         for o in summary.outcomes]})
     return 1 if summary.failed else 0

@@ -85,7 +85,8 @@ def trials_csv(rows: list[dict[str, Any]]) -> str:
 
 
 def report_json(session: Session, entries: list[TrialEntry], pooled: Pooled, figures: list[Figure], data: PlotData,
-                rows: list[dict[str, Any]], config: ScoreConfig, files: list[str]) -> str:
+                rows: list[dict[str, Any]], config: ScoreConfig, files: list[str],
+                shown: dict[str, Any] | None = None, sweep: dict[str, Any] | None = None) -> str:
     from rig.version import software_version
 
     trials = [{"trial": e.trial.name, "id": e.trial.id, "status": e.trial.status, "reason": e.trial.reason,
@@ -103,6 +104,7 @@ def report_json(session: Session, entries: list[TrialEntry], pooled: Pooled, fig
         "config": {"window_s": config.window_s, "hop_s": config.hop_s, "grid_hz": config.grid_hz,
                    "max_lag_s": config.max_lag_s, "band_hz": list(config.pipeline.rate.band_hz),
                    "truth_masks": config.pipeline.truth_masks, "bland_altman_window_s": config.window_s},
+        "settings_shown": shown or {"scores": "original", "settings_hash": None},
         "include_degraded": pooled.include_degraded,
         "trials": trials,
         "rates": rows,
@@ -111,6 +113,7 @@ def report_json(session: Session, entries: list[TrialEntry], pooled: Pooled, fig
                    "bland_altman": None if ba is None else {**asdict(ba), "windows": ba.windows}},
         "figures": [{"name": f.name, "file": f"{f.name}.png", "section": f.section, "caption": f.caption}
                     for f in figures],
+        "sweep": sweep,
         "plotted": data.to_json(),
         "files": files,
     }

@@ -201,6 +201,23 @@ def _pooled_section(pooled: Pooled) -> list[str]:
     return parts
 
 
+def _sweep_table(sweep: Any) -> list[str]:
+    """Per swept parameter and value: the median (25–75 %) MICP relative error, per speed and per distance."""
+    rows = ['<table id="sweep"><tr><th class="text">parameter</th><th>value</th><th class="text">per</th>'
+            '<th>at</th><th class="text">against</th><th>pairs</th><th>no rate</th><th>median rel. error (%)</th>'
+            "<th>25 % (%)</th><th>75 % (%)</th></tr>"]
+    for r in sweep.rows:
+        at = "all" if r.group_value is None else (f"{r.group_value * 100:g} cm/s" if r.group == "speed_m_s"
+                                                   else f"{r.group_value:g} m")
+        rows.append(f'<tr><td class="text">{_e(r.parameter)}</td><td>{_e(r.value)}</td>'
+                    f'<td class="text">{_e(r.group.split("_")[0])}</td><td>{_e(at)}</td>'
+                    f'<td class="text">{_e("UWB" if r.reference == "uwb" else "simulator truth")}</td><td>{r.n}</td><td>{r.no_rate}</td>'
+                    f"<td>{fmt(r.median_relative_error_pct, 2)}</td><td>{fmt(r.q25_relative_error_pct, 2)}</td>"
+                    f"<td>{fmt(r.q75_relative_error_pct, 2)}</td></tr>")
+    rows.append("</table>")
+    return rows
+
+
 def _definitions(config: ScoreConfig) -> list[str]:
     """What every number on the page is; written from the configuration actually used."""
     items = [
@@ -251,7 +268,8 @@ def _image(figure: Figure) -> str:
 
 
 def render_html(session: Session, entries: list[TrialEntry], figures: list[Figure], segmentation: list[list[str]],
-                pooled: Pooled, config: ScoreConfig) -> str:
+                pooled: Pooled, config: ScoreConfig, shown: str = "original scores (rig run / rig score)",
+                sweep: Any = None) -> str:
     from rig.version import software_version
 
     streams = sorted({d for e in entries for d in e.trial.devices})
@@ -261,7 +279,8 @@ def render_html(session: Session, entries: list[TrialEntry], figures: list[Figur
               ("Streams recorded", _e(", ".join(streams) or "–")),
               ("Recorded with", _e(", ".join(f"lidar-rig {v}" for v in recorded_with) or "–")),
               ("Report by", _e(f"lidar-rig {software_version()}, "
-                               f"{dt.datetime.now(dt.timezone.utc).isoformat(timespec='seconds')}"))]
+                               f"{dt.datetime.now(dt.timezone.utc).isoformat(timespec='seconds')}")),
+              ("Scores shown", _e(shown))]
     if session.notes:
         header.append(("Notes", _e(session.notes)))
     degraded = [e.trial.name for e in entries if e.degraded]
@@ -285,6 +304,8 @@ def render_html(session: Session, entries: list[TrialEntry], figures: list[Figur
                      "<th colspan=2>Rel. error &lt; 5 %</th></tr><tr>" + "<th>Raw</th><th>CLAHE</th>" * 3 + "</tr>")
         parts += ["<tr>" + "".join(f"<td>{_e(c)}</td>" for c in row) + "</tr>" for row in segmentation]
         parts.append("</table>")
+    if sweep is not None:
+        parts += ["<h2>Sweep</h2>", *_sweep_table(sweep)]
     session_figures = [f for f in figures if f.section == "session"]
     if session_figures:
         parts.append("<h2>Session figures</h2>")

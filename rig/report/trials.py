@@ -148,15 +148,16 @@ def _score_file_pairs(recording_path: Path) -> dict[int, dict[str, Any]]:
 
 
 def merge_pair_scores(stored: dict[str, Any] | None, score_file: dict[int, dict[str, Any]],
-                      series: TrialSeries | None) -> list[dict[str, Any]]:
-    """One dict per pair: stored summary (catalog) over the score file's over the computed metrics."""
+                      series: TrialSeries | None, stored_as: str = "catalog") -> list[dict[str, Any]]:
+    """One dict per pair: stored summary (catalog, or the re-analysis ``stored_as`` names) over the score
+    file's over the computed metrics."""
     computed = {p.lidar_target: {"lidar_target": p.lidar_target, "uwb_target": p.uwb_target, **p.metrics}
                 for p in (series.pairs if series else [])}
     catalog = {int(p["lidar_target"]): p for p in (stored or {}).get("pairs", []) if "lidar_target" in p}
     merged = []
     for target in sorted(set(computed) | set(catalog) | set(score_file)):
         pair = {**computed.get(target, {}), **score_file.get(target, {}), **catalog.get(target, {})}
-        pair["source"] = "catalog" if target in catalog else "score file" if target in score_file else "computed"
+        pair["source"] = stored_as if target in catalog else "score file" if target in score_file else "computed"
         merged.append(pair)
     return merged
 
@@ -184,8 +185,9 @@ def validate_segmentation(value: Any, trial_id: str) -> dict[str, Any]:
 
 
 def collect_trial(archive: Archive, session: Session, trial: Trial, config: ScoreConfig, cache_dir: Path,
-                  refresh: bool) -> TrialEntry:
-    """One trial's entry: conditions, series (unless aborted or unreadable) and scores."""
+                  refresh: bool, settings_hash: str | None = None) -> TrialEntry:
+    """One trial's entry: conditions, series (unless aborted or unreadable) and scores: the trial's original
+    ones, or with ``settings_hash`` those ``rig reanalyze`` stored under it (the score file is the original's)."""
     from rig import recording
 
     conditions = trial_conditions(session, trial)
@@ -216,8 +218,17 @@ def collect_trial(archive: Archive, session: Session, trial: Trial, config: Scor
         entry.notes.append(f"no UWB comparison: {entry.series.uwb_problem}")
     if entry.series is not None and entry.series.truth_problem:
         entry.notes.append(f"simulator truth not drawn: {entry.series.truth_problem}")
-    score_file = _score_file_pairs(path) if path.is_file() else {}
-    entry.pairs = merge_pair_scores(scores, score_file, entry.series)
+    if settings_hash is None:
+        score_file = _score_file_pairs(path) if path.is_file() else {}
+        entry.pairs = merge_pair_scores(scores, score_file, entry.series)
+        return entry
+    analysis = archive.analysis(trial.id, settings_hash)
+    if analysis is None:
+        entry.notes.append(f"not re-analysed under settings {settings_hash[:12]}: its numbers are computed here")
+    elif analysis.status != "ok":
+        entry.notes.append(f"re-analysis under settings {settings_hash[:12]} failed: {analysis.error}")
+    stored = analysis.scores if analysis is not None and analysis.status == "ok" else None
+    entry.pairs = merge_pair_scores(stored, {}, entry.series, stored_as=f"re-analysis {settings_hash[:12]}")
     return entry
 
 
