@@ -433,6 +433,7 @@ _ARGV: list[str] = []
 EXIT_CODES = """exit codes (every command):
   0    done; for rig run, rig demo and rig record: every trial complete and within the quality limits
   1    done, but something failed or a trial is degraded (rig sessions verify: problems found;
+       rig reanalyze: a trial could not be analysed;
        rig devices: a device missing or not answering; rig check: a clause failed); also an internal error
   2    usage or input error: one line names the file, field or frame (nothing was changed)
   130  interrupted (Ctrl-C or SIGTERM); what was recorded is kept and catalogued"""

@@ -34,6 +34,11 @@ _TABLE: dict[str, tuple[str, str, str, str]] = {
                "add_arguments", "bench_record"),
     "live": ("live analysis beside the recorder: recorder drops, live frames/s, capture-to-live latency, live vs "
              "offline rate, CPU per core", "rig.live.bench", "add_arguments", "bench_live"),
+    "reanalyze": ("rig reanalyze's trials per minute with 1 and 2 Dask worker processes on one simulated archive, "
+                  "and the speed-up (goal ≥ 1.8×)", "rig.reanalyze.bench", "add_arguments", "bench_reanalyze"),
+    "roi-weight": ("the RoI-weight sweep on the simulated speed × distance grid: MICP error per weight and cell, "
+                   "is 0.2 the best and how flat is the optimum", "rig.reanalyze.bench", "add_roi_weight_arguments",
+                   "bench_roi_weight"),
 }
 
 

@@ -14,7 +14,6 @@ hold thousands of futures (or, with ``--send-data``, thousands of recordings) in
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import datetime as dt
 import logging
 import os
@@ -215,14 +214,16 @@ def reanalyse(archive: Archive, trials: list[Trial], variants: list[Variant], cl
         job = next(queue, None)
         if job is None:
             return None
-        if send_data:
+        data = None
+        if send_data:  # scattered apart from the task: the recording is data, not part of the task graph
             try:
-                job = dataclasses.replace(job, data=Path(job.path).read_bytes())
+                data = client.scatter(Path(job.path).read_bytes(), hash=False)
             except OSError as exc:
                 finished(Outcome(job.trial_id, job.settings_hash, False,
                                  error=f"{job.path}: cannot be read ({exc.strerror or exc})"))
                 return submit()
-        future = client.submit(run_job, job, key=f"reanalyze-{job.settings_hash[:16]}-{job.trial_id}", pure=False)
+        future = client.submit(run_job, job, data, key=f"reanalyze-{job.settings_hash[:16]}-{job.trial_id}",
+                               pure=False)
         running[future] = job
         return future
 

@@ -55,6 +55,9 @@ class Outcome:
     scores: dict[str, Any] | None = None
     error: str = ""
     elapsed_s: float = 0.0
+    cpu_s: float = 0.0
+    """CPU seconds of the worker process over the task (all its threads): on a shared machine, what the
+    trial cost apart from waiting for a core."""
     worker: str = field(default_factory=lambda: f"{socket.gethostname()}:{os.getpid()}")
 
 
@@ -153,21 +156,28 @@ def _checked_path(job: Job, folder: str) -> Path:
     return path
 
 
-def run_job(job: Job) -> Outcome:
-    """Analyse and score one trial; every failure becomes a failed Outcome with one line."""
+def run_job(job: Job, data: bytes | None = None) -> Outcome:
+    """Analyse and score one trial; every failure becomes a failed Outcome with one line. ``data``: the
+    recording's bytes, sent apart from the job (scattered to the worker) with ``--send-data``."""
+    import dataclasses
+
     from rig.crash_log import one_line
 
-    started = time.perf_counter()
+    if data is not None:
+        job = dataclasses.replace(job, data=data)
+    started, cpu = time.perf_counter(), time.process_time()
     one_thread()
     try:
         with tempfile.TemporaryDirectory(prefix="rig-reanalyze-") as folder:
             scores = analyse(job, _checked_path(job, folder))
-        return Outcome(job.trial_id, job.settings_hash, True, scores, elapsed_s=time.perf_counter() - started)
+        return Outcome(job.trial_id, job.settings_hash, True, scores, elapsed_s=time.perf_counter() - started,
+                       cpu_s=time.process_time() - cpu)
     except RigError as exc:
         error = str(exc)
     except Exception as exc:  # noqa: BLE001 - a bug or a broken file in one trial must not stop the others
         error = one_line(exc)
-    return Outcome(job.trial_id, job.settings_hash, False, error=error, elapsed_s=time.perf_counter() - started)
+    return Outcome(job.trial_id, job.settings_hash, False, error=error, elapsed_s=time.perf_counter() - started,
+                   cpu_s=time.process_time() - cpu)
 
 
 def warm_up() -> str:
