@@ -170,8 +170,8 @@ class DaskProfile:
                                 "SLURM cluster); unset: a local cluster on this machine")
     workers: int | None = key(None, "local worker processes (one thread each); unset: one per core",
                               Bound(1, 1024, "processes"))
-    worker_memory_gib: float | None = key(None, "memory limit of each local worker, GiB; unset: 90 % of the "
-                                          "machine's memory shared among them", Bound(0.25, 4096.0, "GiB"))
+    worker_memory: str | None = key(None, "memory limit of each local worker, a size such as \"4GiB\"; unset: 90 % "
+                                    "of the machine's memory shared among them")
 
 
 SECTIONS: dict[str, type] = {"lidar": LidarProfile, "radar": RadarProfile, "robot_base": RobotBaseProfile,
@@ -300,6 +300,10 @@ def _check_section(where: str, made: Any) -> None:
         if not sep or scheme not in ("tcp", "tls", "ucx", "inproc", "ws", "wss") or not rest or " " in rest:
             raise RigError(f"{where} scheduler = {made.scheduler!r}: expected a Dask scheduler address such as "
                            "tcp://HOST:8786")
+    if isinstance(made, DaskProfile) and made.worker_memory is not None:
+        from rig.reanalyze.cli import memory_bytes
+
+        memory_bytes(made.worker_memory, f"{where} worker_memory =")
     if isinstance(made, LidarProfile):
         if (made.width, made.height) not in ((320, 240), (640, 480), (1024, 768)):
             raise RigError(f"{where} width × height = {made.width}×{made.height}: expected 320×240, 640×480 or 1024×768")

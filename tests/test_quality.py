@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from rig import cli, quality, strict_json
-from rig.archive import Archive
+from rig.archive import SCHEMA_VERSION, Archive
 from rig.errors import RigError
 from rig.profile import QualityProfile, parse_profile
 from rig.recording import RecordingWriter
@@ -269,7 +269,7 @@ def test_a_version_2_catalog_is_migrated_to_degraded_and_quality(tmp_path: Path)
         assert arch.trial(trial.id).quality_reasons == degraded["reasons"] == [arch.trial(trial.id).reason]
         cleared = arch.set_quality(trial.id, {"status": "ok", "reasons": []})
         assert (cleared.status, cleared.reason) == ("complete", "")
-        assert arch.db.execute("SELECT max(version) AS v FROM schema_version").fetchone()["v"] == 3
+        assert arch.db.execute("SELECT max(version) AS v FROM schema_version").fetchone()["v"] == SCHEMA_VERSION
         assert arch.db.execute("SELECT 1 FROM sqlite_master WHERE name = 'trials_by_session'").fetchone()
 
 

@@ -210,3 +210,29 @@ def test_a_version_3_catalog_migrates_to_4_and_keeps_its_trials(study: Path, tmp
         assert archive.analyses() == [] and all(t.scores == ORIGINAL for t in archive.trials())
         schema = archive.db.execute("SELECT sql FROM sqlite_master WHERE name = 'analyses'").fetchone()[0]
     assert "settings_hash" in schema and "pipeline_version" in schema
+
+
+def test_trials_are_chosen_by_session_trial_and_filters(study: Path) -> None:
+    import datetime as dt
+
+    from rig.errors import RigError
+    from rig.reanalyze.cli import select_trials
+
+    with Archive(study) as archive:
+        speed, seated = (s.id for s in sorted(archive.sessions(), key=lambda s: s.protocol != "speed"))
+        today = archive.session(speed).date
+        tomorrow = (dt.date.fromisoformat(today) + dt.timedelta(days=1)).isoformat()
+        names = lambda trials: sorted(t.name for t in trials)  # noqa: E731
+        assert names(select_trials(archive, [], True)) == ["broken", "speed_0", "speed_1", "still"]
+        assert names(select_trials(archive, [seated, f"{speed}/speed_1"], False)) == ["speed_1", "still"]
+        assert names(select_trials(archive, [], True, protocol="seated")) == ["still"]
+        assert names(select_trials(archive, [], True, participant="P01", until=today)) == ["broken", "speed_0",
+                                                                                           "speed_1"]
+        assert select_trials(archive, [], True, since=tomorrow) == []
+        assert select_trials(archive, [], True, statuses=["aborted"]) == []
+        with pytest.raises(RigError, match="or --all"):
+            select_trials(archive, [], False)
+        with pytest.raises(RigError, match="--since 'May 1': expected a date YYYY-MM-DD"):
+            select_trials(archive, [], True, since="May 1")
+        with pytest.raises(RigError, match="session 'nope' is not in the catalog"):
+            select_trials(archive, ["nope"], False)

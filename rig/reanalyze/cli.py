@@ -48,8 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hop", type=float, default=None, help="rate window hop, s (default 2, as rig score)")
     p.add_argument("--workers", type=int, default=None,
                    help="local worker processes, one thread each (default: the profile's [dask] workers, else one per core)")
-    p.add_argument("--worker-memory", type=float, default=None, metavar="GIB",
-                   help="memory limit of each local worker, GiB (default: 90 %% of the memory shared among them)")
+    p.add_argument("--worker-memory", default=None, metavar="BYTES",
+                   help="memory limit of each local worker, bytes or with Dask's units (4GiB, 3.5GB; default: 90 %% "
+                        "of the memory shared among them)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="an existing Dask scheduler (default: the profile's [dask] scheduler, else a local cluster)")
     p.add_argument("--send-data", action="store_true",
@@ -120,16 +121,29 @@ def cluster_spec(args: argparse.Namespace) -> ClusterSpec:
 
     if args.workers is not None and args.workers < 1:
         raise RigError(f"--workers {args.workers}: at least 1 (--serial runs without Dask)")
-    if args.worker_memory is not None and not (0.25 <= args.worker_memory <= 4096):
-        raise RigError(f"--worker-memory {args.worker_memory:g}: 0.25–4096 GiB")
     if args.scheduler is not None and args.workers is not None:
         raise RigError("--scheduler uses that scheduler's workers; --workers sizes a local cluster: give one")
     profile = find_profile(args.rig).dask
     scheduler = args.scheduler or (profile.scheduler if args.workers is None else None)
     if scheduler is not None and "://" not in scheduler:
         raise RigError(f"--scheduler {scheduler}: expected an address such as tcp://HOST:8786")
+    memory = args.worker_memory or profile.worker_memory
     return ClusterSpec(scheduler=scheduler, workers=args.workers or profile.workers,
-                       memory_gib=args.worker_memory or profile.worker_memory_gib)
+                       memory_bytes=memory_bytes(memory, "--worker-memory" if args.worker_memory else
+                                                 "[dask] worker_memory") if memory else None)
+
+
+def memory_bytes(text: str, what: str) -> int:
+    """``4GiB``, ``3.5GB``, ``4e9`` → bytes (Dask's own parser); RigError naming ``what`` otherwise."""
+    from dask.utils import parse_bytes
+
+    try:
+        value = parse_bytes(text)
+    except (ValueError, TypeError):
+        raise RigError(f"{what} {text!r}: expected bytes, or a size such as 4GiB or 3.5GB") from None
+    if value < 256 * 2**20:
+        raise RigError(f"{what} {text!r}: at least 256MiB (a worker holds a recording and the pipeline)")
+    return int(value)
 
 
 def _pair(outcome_scores: dict[str, Any] | None) -> dict[str, Any]:

@@ -46,8 +46,8 @@ class ClusterSpec:
     """``tcp://HOST:PORT`` of a running Dask scheduler; None: a LocalCluster on this machine."""
     workers: int | None = None
     """Local worker processes (default: one per core)."""
-    memory_gib: float | None = None
-    """Memory limit of each local worker, GiB (default: 90 % of this machine's memory shared among them)."""
+    memory_bytes: int | None = None
+    """Memory limit of each local worker (default: 90 % of this machine's memory shared among them)."""
 
 
 def local_workers(spec: ClusterSpec) -> int:
@@ -58,8 +58,8 @@ def local_workers(spec: ClusterSpec) -> int:
 
 
 def _memory_limit(spec: ClusterSpec, workers: int) -> int:
-    if spec.memory_gib is not None:
-        return int(spec.memory_gib * 2**30)
+    if spec.memory_bytes is not None:
+        return spec.memory_bytes
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):  # pragma: no cover - not Linux
