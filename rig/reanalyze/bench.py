@@ -92,7 +92,7 @@ def _bench_trials(count: int, duration_s: float, rate_hz: float) -> list[Any]:
     from rig.simulate import SimulatedTrial
 
     speeds = (0.0, 0.1, 0.2)
-    return [SimulatedTrial(speed_m_s=speeds[k % 3], distance_m=2.0 + (k // 3) % 2, duration_s=duration_s,
+    return [SimulatedTrial(speed_m_s=speeds[k % 3], distance_m=2.0, duration_s=duration_s,
                            rate_hz=rate_hz, seed=k + 1, rate_bpm=12.0 + k % 7) for k in range(count)]
 
 
@@ -110,11 +110,9 @@ def time_reanalysis(root: Path, workers: int, config: Any) -> dict[str, Any]:
         load_before = _load()
         summary = reanalyse(archive, trials, [variant(config)], client, redo=True)
         wall = time.perf_counter() - ready
-    if summary.failed:
-        raise RigError(f"bench reanalyze: {len(summary.failed)} trial(s) failed, first: {summary.failed[0].error}")
-    return {"workers": workers, "trials": len(trials), "startup_s": ready - started, "wall_s": wall,
-            "trials_per_min": len(trials) / wall * 60.0, "task_s_mean": float(np.mean([o.elapsed_s for o in summary.done])),
-            "task_cpu_s_mean": float(np.mean([o.cpu_s for o in summary.done])),
+    return {"workers": workers, "trials": len(trials), "failed": [o.error for o in summary.failed], "startup_s": ready - started, "wall_s": wall,
+            "trials_per_min": len(trials) / wall * 60.0, "task_s_mean": float(np.mean([o.elapsed_s for o in summary.outcomes])),
+            "task_cpu_s_mean": float(np.mean([o.cpu_s for o in summary.outcomes])),
             "load_before": load_before, "load_after": _load()}
 
 
@@ -160,12 +158,12 @@ def _print_speed(report: dict[str, Any]) -> None:
 
     table = Table(title=f"rig reanalyze on {report['trials']} trials ({report['archive']}, {report['segmentation']}), "
                         f"{report['cpus']} CPUs")
-    for name in ("workers", "cluster start s", "wall s", "trials/min", "task s (mean)", "task CPU s (mean)",
+    for name in ("workers", "cluster start s", "wall s", "trials/min", "failed", "task s (mean)", "task CPU s (mean)",
                  "load before", "load after"):
         table.add_column(name, justify="right")
     for r in report["runs"]:
         table.add_row(str(r["workers"]), f"{r['startup_s']:.1f}", f"{r['wall_s']:.1f}", f"{r['trials_per_min']:.1f}",
-                      f"{r['task_s_mean']:.2f}", f"{r['task_cpu_s_mean']:.2f}", " ".join(f"{v:g}" for v in r["load_before"]),
+                      str(len(r["failed"])), f"{r['task_s_mean']:.2f}", f"{r['task_cpu_s_mean']:.2f}", " ".join(f"{v:g}" for v in r["load_before"]),
                       " ".join(f"{v:g}" for v in r["load_after"]))
     console = terminal.console()
     console.print(table)
@@ -302,7 +300,7 @@ def _print_weights(report: dict[str, Any]) -> None:
                       f"{r['median_uwb_error_pct']:.2f}", str(r["no_rate"]))
     console = terminal.console()
     console.print(table)
-    console.print(f"best weight {report['best_weight']:g} (median {report['best_median_truth_error_pct']:.2f} %); within "
+    console.print(f"best weight {report['best_weight']:g} (median {report['best_median_truth_error_pct']:.3f} %); within "
                   f"{report['plateau_pct']:g} percentage points of it: {', '.join(f'{w:g}' for w in report['plateau_weights'])}; "
                   f"0.2 is {'the best' if report['paper_weight_is_best'] else 'not the best'} and "
                   f"{'on' if report['paper_weight_on_plateau'] else 'off'} the plateau "
