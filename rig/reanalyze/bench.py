@@ -110,8 +110,9 @@ def time_reanalysis(root: Path, workers: int, config: Any) -> dict[str, Any]:
         load_before = _load()
         summary = reanalyse(archive, trials, [variant(config)], client, redo=True)
         wall = time.perf_counter() - ready
-    return {"workers": workers, "trials": len(trials), "failed": [o.error for o in summary.failed], "startup_s": ready - started, "wall_s": wall,
-            "trials_per_min": len(trials) / wall * 60.0, "task_s_mean": float(np.mean([o.elapsed_s for o in summary.outcomes])),
+    return {"workers": workers, "trials": len(trials), "failed": [o.error for o in summary.failed],
+            "startup_s": ready - started, "wall_s": wall, "trials_per_min": len(trials) / wall * 60.0,
+            "task_s_mean": float(np.mean([o.elapsed_s for o in summary.outcomes])),
             "task_cpu_s_mean": float(np.mean([o.cpu_s for o in summary.outcomes])),
             "load_before": load_before, "load_after": _load()}
 
@@ -140,7 +141,8 @@ def bench_reanalyze(args: argparse.Namespace) -> int:
         runs = [time_reanalysis(root, w, config) for w in args.workers]
     speedup = runs[-1]["trials_per_min"] / runs[0]["trials_per_min"]
     report = {"archive": "simulated" if args.root is None else str(args.root), "trials": runs[0]["trials"],
-              "duration_s": args.duration if args.root is None else None, "rate_hz": args.rate if args.root is None else None,
+              "duration_s": args.duration if args.root is None else None,
+              "rate_hz": args.rate if args.root is None else None,
               "segmentation": "truth masks" if args.truth_masks else "model", "cpus": os.cpu_count(),
               "archive_built_s": built_s, "runs": runs, "speedup": speedup, "goal_speedup": GOAL_SPEEDUP,
               "goal_met": speedup >= GOAL_SPEEDUP, "load_average": _load()}
@@ -163,7 +165,8 @@ def _print_speed(report: dict[str, Any]) -> None:
         table.add_column(name, justify="right")
     for r in report["runs"]:
         table.add_row(str(r["workers"]), f"{r['startup_s']:.1f}", f"{r['wall_s']:.1f}", f"{r['trials_per_min']:.1f}",
-                      str(len(r["failed"])), f"{r['task_s_mean']:.2f}", f"{r['task_cpu_s_mean']:.2f}", " ".join(f"{v:g}" for v in r["load_before"]),
+                      str(len(r["failed"])), f"{r['task_s_mean']:.2f}", f"{r['task_cpu_s_mean']:.2f}",
+                      " ".join(f"{v:g}" for v in r["load_before"]),
                       " ".join(f"{v:g}" for v in r["load_after"]))
     console = terminal.console()
     console.print(table)
@@ -174,7 +177,8 @@ def _print_speed(report: dict[str, Any]) -> None:
 
 # -- rig bench roi-weight ---------------------------------------------------------------------------
 def add_roi_weight_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--weights", default="0,0.05,0.1,0.2,0.5,1.0", help="RoI weights swept (default the issue's six)")
+    parser.add_argument("--weights", default="0,0.05,0.1,0.2,0.5,1.0",
+                        help="RoI weights swept, comma-separated (default 0,0.05,0.1,0.2,0.5,1.0)")
     parser.add_argument("--speeds", type=float, nargs="+", default=[0.0, 0.1, 0.2], help="base speeds, m/s")
     parser.add_argument("--distances", type=float, nargs="+", default=[2.0, 4.0], help="distances, m")
     parser.add_argument("--seeds", type=int, default=1, help="trials per cell (default 1)")
@@ -218,9 +222,11 @@ def summarise_weights(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "median_uwb_error_pct": float(np.median(uwb)),
             "no_rate": int(sum(r["no_rate"] for r in mine)), "trials": len(mine)})
     best = min(table, key=lambda r: r["median_truth_error_pct"])
-    plateau = [r["roi_weight"] for r in table if r["median_truth_error_pct"] <= best["median_truth_error_pct"] + FLAT_PCT]
+    plateau = [r["roi_weight"] for r in table
+               if r["median_truth_error_pct"] <= best["median_truth_error_pct"] + FLAT_PCT]
     paper = next((r for r in table if r["roi_weight"] == 0.2), None)
-    return {"weights": table, "best_weight": best["roi_weight"], "best_median_truth_error_pct": best["median_truth_error_pct"],
+    return {"weights": table, "best_weight": best["roi_weight"],
+            "best_median_truth_error_pct": best["median_truth_error_pct"],
             "plateau_weights": plateau, "plateau_pct": FLAT_PCT,
             "paper_weight_0_2_median_truth_error_pct": paper["median_truth_error_pct"] if paper else None,
             "paper_weight_is_best": bool(paper is not None and best["roi_weight"] == 0.2),
@@ -259,7 +265,8 @@ def bench_roi_weight(args: argparse.Namespace) -> int:
         session = simulated_archive(root, trials, client)
         with Archive(root, create=False) as archive:
             catalogued = archive.trials(session)
-            conditions = {t.id: (c.speed_m_s, c.distance_m) for t, c in zip(catalogued, _sorted_like(catalogued, trials))}
+            simulated = _sorted_like(catalogued, trials)
+            conditions = {t.id: (c.speed_m_s, c.distance_m) for t, c in zip(catalogued, simulated)}
             summary = reanalyse(archive, catalogued, variants, client)
             rows = _rows_from(archive, variants, conditions)
     report = {"trials": len(trials), "speeds_m_s": args.speeds, "distances_m": args.distances, "seeds": args.seeds,
@@ -288,7 +295,8 @@ def _print_weights(report: dict[str, Any]) -> None:
     from rig import terminal
 
     table = Table(title=f"MICP relative rate error vs the simulator's truth (%), per RoI weight — {report['trials']} "
-                        f"simulated trials, {report['duration_s']:g} s at {report['rate_hz']:g} Hz, {report['segmentation']}")
+                        f"simulated trials, {report['duration_s']:g} s at {report['rate_hz']:g} Hz, "
+                        f"{report['segmentation']}")
     table.add_column("RoI weight", justify="right")
     for c in report["weights"][0]["cells"]:
         table.add_column(f"{c['speed_m_s'] * 100:g} cm/s {c['distance_m']:g} m", justify="right")
@@ -300,8 +308,9 @@ def _print_weights(report: dict[str, Any]) -> None:
                       f"{r['median_uwb_error_pct']:.2f}", str(r["no_rate"]))
     console = terminal.console()
     console.print(table)
-    console.print(f"best weight {report['best_weight']:g} (median {report['best_median_truth_error_pct']:.3f} %); within "
-                  f"{report['plateau_pct']:g} percentage points of it: {', '.join(f'{w:g}' for w in report['plateau_weights'])}; "
+    plateau = ", ".join(f"{w:g}" for w in report["plateau_weights"])
+    console.print(f"best weight {report['best_weight']:g} (median {report['best_median_truth_error_pct']:.3f} %); "
+                  f"within {report['plateau_pct']:g} percentage points of it: {plateau}; "
                   f"0.2 is {'the best' if report['paper_weight_is_best'] else 'not the best'} and "
                   f"{'on' if report['paper_weight_on_plateau'] else 'off'} the plateau "
                   f"({report['wall_s']:.0f} s, load {' '.join(f'{v:g}' for v in report['load_average'])})")

@@ -47,7 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=float, default=None, help="rate window, s (default 20, as rig score)")
     p.add_argument("--hop", type=float, default=None, help="rate window hop, s (default 2, as rig score)")
     p.add_argument("--workers", type=int, default=None,
-                   help="local worker processes, one thread each (default: the profile's [dask] workers, else one per core)")
+                   help="local worker processes, one thread each (default: the profile's [dask] workers, "
+                        "else one per core)")
     p.add_argument("--worker-memory", default=None, metavar="BYTES",
                    help="memory limit of each local worker, bytes or with Dask's units (4GiB, 3.5GB; default: 90 %% "
                         "of the memory shared among them)")
@@ -221,7 +222,8 @@ def run_reanalyze(args: argparse.Namespace) -> int:
             "workers": summary.workers, "scheduler": summary.scheduler, "dashboard": summary.dashboard,
             "settings": rows,
             "results": [{"trial": o.trial_id, "settings_hash": o.settings_hash, "ok": o.ok,
-                         "elapsed_s": o.elapsed_s, "worker": o.worker, "rate_error_bpm": _pair(o.scores).get("rate_error_bpm"),
+                         "elapsed_s": o.elapsed_s, "worker": o.worker,
+                         "rate_error_bpm": _pair(o.scores).get("rate_error_bpm"),
                          "relative_error_pct": _pair(o.scores).get("relative_error_pct")}
                         for o in summary.outcomes]})
     return 1 if summary.failed else 0

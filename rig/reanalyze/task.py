@@ -77,10 +77,12 @@ def _segmenter(job: Job) -> Any:
     config = job.config.pipeline
     if config.truth_masks:
         return None
-    from pipeline.segmentation_model import ModelSpec, PersonSegmenter, _default_model_path
+    from pipeline.models.registry import default_model_path
+    from pipeline.segmentation_model import ModelSpec, PersonSegmenter
 
     spec = config.model if isinstance(config.model, ModelSpec) else None
-    path = Path(spec.path if spec is not None and spec.path else config.model or _default_model_path())
+    path = Path(spec.path if spec is not None and spec.path else
+                (config.model if spec is None and config.model else default_model_path()))
     key = f"{path.resolve()}|{spec!r}"
     if key not in _model_digests:
         try:
@@ -173,7 +175,7 @@ def run_job(job: Job, data: bytes | None = None) -> Outcome:
         return Outcome(job.trial_id, job.settings_hash, True, scores, elapsed_s=time.perf_counter() - started,
                        cpu_s=time.process_time() - cpu)
     except RigError as exc:
-        error = str(exc)
+        error = " ".join(str(exc).split())  # one line, whatever the message held
     except Exception as exc:  # noqa: BLE001 - a bug or a broken file in one trial must not stop the others
         error = one_line(exc)
     return Outcome(job.trial_id, job.settings_hash, False, error=error, elapsed_s=time.perf_counter() - started,
