@@ -777,7 +777,8 @@ class Archive:
     def manifest(self, session_id: str) -> dict[str, Any]:
         session = self.session(session_id)
         return {"schema_version": SCHEMA_VERSION, "exported_at": _now(), "session": session.to_json(),
-                "trials": [t.to_json() | {"file": Path(t.path).name} for t in self.trials(session_id)]}
+                "trials": [t.to_json() | {"file": Path(t.path).name} for t in self.trials(session_id)],
+                "analyses": [a.to_json() for a in self.analyses(session=session_id)]}
 
     def export(self, session_id: str, output: str | Path, force: bool = False) -> Path:
         """The session's files, their ``.score.json`` and a ``manifest.json`` into a folder or a ``.zip``.

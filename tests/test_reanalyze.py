@@ -174,6 +174,9 @@ def test_a_sweep_stores_one_result_per_combination_and_the_report_plots_it(root:
     assert data["sweep"]["parameters"] == ["icp.max_iterations", "roi_weight"]
     assert {r["value"] for r in data["sweep"]["rows"] if r["parameter"] == "roi_weight"} == {0.0, 0.5}
     assert (report / "sweep_roi_weight.png").is_file() and "Scores shown" in (report / "index.html").read_text()
+    assert main(["sessions", "export", seated, "--root", str(root), "-o", str(root / "export")]) == 0
+    manifest = json.loads((root / "export" / seated / "manifest.json").read_text())
+    assert sorted(a["settings_hash"] for a in manifest["analyses"]) == sorted(a.settings_hash for a in stored)
 
 
 @pytest.mark.parametrize("argv, message", [
