@@ -198,7 +198,11 @@ def override(config: ScoreConfig, key: str, text: str) -> ScoreConfig:
     """``config`` with the PipelineConfig field ``key`` (dotted for nested) set from ``text``."""
     if not key:
         raise RigError(f"--sweep ={text}: expected KEY=VALUE,VALUE,… (e.g. roi_weight=0,0.2)")
-    return dataclasses.replace(config, pipeline=_replace(config.pipeline, key.split("."), text, key))
+    try:
+        return dataclasses.replace(config, pipeline=_replace(config.pipeline, key.split("."), text, key))
+    except RigError as exc:  # a dataclass's own check (e.g. projection's choices): say which --sweep it was
+        message = str(exc)
+        raise RigError(message if message.startswith("--sweep") else f"--sweep {key}={text}: {message}") from None
 
 
 def parse_sweeps(items: list[str] | None) -> list[tuple[str, list[str]]]:
