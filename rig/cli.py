@@ -334,6 +334,12 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
                    help="pool degraded trials too (default: drawn and marked, left out of pooled numbers)")
     p.add_argument("--force", action="store_true",
                    help="replace files in the report folder that an earlier report did not write")
+    p.add_argument("--settings", metavar="HASH", default=None,
+                   help="show the results rig reanalyze stored under these settings (a unique prefix will do), the "
+                        "series computed with them; default: the trials' original scores")
+    p.add_argument("--sweep", action="store_true",
+                   help="add the sweep: MICP error (median, 25–75 %%) per speed and distance against each parameter "
+                        "the session's stored settings vary (rig reanalyze --sweep)")
 
     def run(args: argparse.Namespace) -> int:
         from rig.archive import archive_root
@@ -341,6 +347,21 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
 
         args.root = archive_root(args.root, args.rig)
         return run_report(args)
+
+    p.set_defaults(func=run)
+
+
+def _add_reanalyze(sub: argparse._SubParsersAction) -> None:
+    p = command(sub, "reanalyze", help="the pipeline and scoring again over archived trials as Dask tasks "
+                                       "(sweeps too), results stored per settings hash (docs/reanalysis.md)")
+    from rig.reanalyze.cli import add_arguments  # light: argparse only until it runs
+
+    add_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from rig.reanalyze.cli import run_reanalyze
+
+        return run_reanalyze(args)
 
     p.set_defaults(func=run)
 
@@ -401,6 +422,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_recover,
     _add_resync,
     _add_report,
+    _add_reanalyze,
     _add_run,
     _add_replay,
 ]
@@ -411,6 +433,7 @@ _ARGV: list[str] = []
 EXIT_CODES = """exit codes (every command):
   0    done; for rig run, rig demo and rig record: every trial complete and within the quality limits
   1    done, but something failed or a trial is degraded (rig sessions verify: problems found;
+       rig reanalyze: a trial could not be analysed;
        rig devices: a device missing or not answering; rig check: a clause failed); also an internal error
   2    usage or input error: one line names the file, field or frame (nothing was changed)
   130  interrupted (Ctrl-C or SIGTERM); what was recorded is kept and catalogued"""
