@@ -29,8 +29,11 @@ class SegmentationConfig:
     """Smaller components are noise or fragments, not people."""
     depth_band_m: float = 0.7
     """Pixels deeper than this behind a person's median depth are background leaking into the mask."""
-    min_mean_probability: float = 0.75
-    """A person is seen with confidence; a component the model is unsure of is leakage onto furniture."""
+    min_mean_probability: float = 0.6
+    """A person is seen with confidence; a component the model is unsure of is leakage onto furniture. Was
+    0.75: a person at 4 m whom the model sees at a mean of 0.6–0.7 was then dropped in half the frames (the
+    hard grid's 4 m trials tracked 43–57 %); look-alikes that pass this are what the head-and-shoulders check
+    (:mod:`pipeline.person_shape`) rejects."""
     height_m: tuple[float, float] = (0.55, 2.3)
     """Plausible vertical extent of a (possibly cropped) person, metres."""
     width_m: tuple[float, float] = (0.15, 1.6)
