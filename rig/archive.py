@@ -117,6 +117,12 @@ _PSEUDONYM = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
+def natural_key(name: str) -> tuple[Any, ...]:
+    """``speed_5`` before ``speed_10``: digit runs compare as numbers, the rest as case-folded text."""
+    return tuple((0, int(part), "") if part.isdigit() else (1, 0, part.casefold())
+                 for part in re.split(r"(\d+)", name) if part)
+
+
 def validate_pseudonym(participant: str) -> str:
     """The pseudonym itself, or RigError if it could identify a person.
 
@@ -627,10 +633,11 @@ class Archive:
                      row["original"], json.loads(row["quality"]) if row["quality"] else None)
 
     def trials(self, session: str | None = None, status: str | None = None) -> list[Trial]:
+        """Trials in natural order of their ids (``speed_5`` before ``speed_10``), as everything lists them."""
         rows = self.db.execute(
-            "SELECT * FROM trials WHERE (? IS NULL OR session_id = ?) AND (? IS NULL OR status = ?) ORDER BY id",
+            "SELECT * FROM trials WHERE (? IS NULL OR session_id = ?) AND (? IS NULL OR status = ?)",
             (session, session, status, status)).fetchall()
-        return [self._trial(r) for r in rows]
+        return sorted((self._trial(r) for r in rows), key=lambda t: natural_key(t.id))
 
     def trial_path(self, trial: Trial) -> Path:
         return self.root / trial.path

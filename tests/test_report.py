@@ -138,7 +138,7 @@ def test_trials_are_in_natural_order(built):
     root, session_id, out, _ = built
     with Archive(root) as arch:
         catalogued = [t.name for t in arch.trials(session_id)]
-    assert catalogued.index("speed_10") < catalogued.index("speed_5")  # the catalog's order is not natural
+    assert catalogued.index("speed_5") < catalogued.index("speed_10")  # the catalog lists them naturally too
     table = (out / "index.html").read_text().split('id="trials"')[1].split("</table>")[0]
     names = re.findall(r'<tr class="[^"]*"><td class="text">([^<]+)</td>', table)
     assert names == ["aborted", "lidar_only", "speed_5", "speed_10"]

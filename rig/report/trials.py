@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 import json
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -18,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rig import archive as archive_module
+from rig.archive import natural_key  # noqa: F401  (the report sorts with it, as the catalog does)
 from rig.errors import RigError
 from rig.report.series import TrialSeries, trial_series
 
@@ -34,10 +34,6 @@ LEFT_OUT_STATUSES = ("aborted", "recording", "interrupted")
 DEGRADED = "degraded"
 
 
-def natural_key(name: str) -> tuple[Any, ...]:
-    """``speed_5`` before ``speed_10``: digit runs compare as numbers, the rest as case-folded text."""
-    return tuple((0, int(part), "") if part.isdigit() else (1, 0, part.casefold())
-                 for part in re.split(r"(\d+)", name) if part)
 
 
 @dataclass
