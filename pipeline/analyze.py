@@ -248,7 +248,8 @@ class _StageTimer:
         return now
 
 
-def _box_iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
+def box_iou(a: tuple[int, int, int, int] | list[int], b: tuple[int, int, int, int] | list[int]) -> float:
+    """Intersection over union of two boxes (u0, v0, u1, v1), inclusive."""
     w = min(a[2], b[2]) - max(a[0], b[0]) + 1
     h = min(a[3], b[3]) - max(a[1], b[1]) + 1
     if w <= 0 or h <= 0:
@@ -263,8 +264,8 @@ def target_in_box(targets: list[TargetResult], bbox: tuple[int, int, int, int] |
     """The target whose first-frame box overlaps ``bbox`` best (e.g. the simulator's true person); None if none does."""
     if not targets or bbox is None:
         return None
-    best = max(targets, key=lambda t: _box_iou(t.bbox_px, bbox))
-    return best if _box_iou(best.bbox_px, bbox) > min_iou else None
+    best = max(targets, key=lambda t: box_iou(t.bbox_px, bbox))
+    return best if box_iou(best.bbox_px, bbox) > min_iou else None
 
 
 def _relative_pose(a: np.ndarray, b: np.ndarray) -> float:
@@ -390,7 +391,8 @@ class Analyzer:
         if tally < 1:
             self._rejected[inst.track_id] = {
                 "track_id": inst.track_id, "bbox_px": list(inst.bbox_px), "frame": frame.index,
-                "reason": verdict.reason if not verdict.person else judged["reason"] if judged else "",
+                # A pass that leaves the tally below 1 follows a failure: that failure is still the reason.
+                "reason": judged["reason"] if verdict.person else verdict.reason,
                 "seen": self._seen[inst.track_id], "tally": tally}
             return None
         self._rejected.pop(inst.track_id, None)

@@ -42,20 +42,13 @@ def make_hard_cases(quick: bool, seeds: int, duration_s: float, rate_hz: float) 
             for n, distances in grid.items() for d in distances for v in speeds for s in range(seeds)]
 
 
-def _box_iou(a: list[int] | tuple[int, ...], b: list[int] | tuple[int, ...]) -> float:
-    w = min(a[2], b[2]) - max(a[0], b[0]) + 1
-    h = min(a[3], b[3]) - max(a[1], b[1]) + 1
-    if w <= 0 or h <= 0:
-        return 0.0
-    area = lambda r: (r[2] - r[0] + 1) * (r[3] - r[1] + 1)  # noqa: E731
-    return w * h / (area(a) + area(b) - w * h)
-
-
 def match_targets(target_boxes: list[list[int]], person_boxes: list[list[int] | None]) -> dict[int, int]:
     """Person index → target index, one to one, by box overlap (at least ``MIN_MATCH_IOU``)."""
+    from pipeline.analyze import box_iou
+
     if not target_boxes or not person_boxes:
         return {}
-    iou = np.array([[_box_iou(t, p) if p is not None else 0.0 for t in target_boxes] for p in person_boxes])
+    iou = np.array([[box_iou(t, p) if p is not None else 0.0 for t in target_boxes] for p in person_boxes])
     rows, cols = linear_sum_assignment(-iou)
     return {int(r): int(c) for r, c in zip(rows, cols) if iou[r, c] >= MIN_MATCH_IOU}
 
